@@ -12,8 +12,8 @@ agent's network, one forward-mode JVP, a JVP with 10 tangents at once (what
 ``jacobian_blocks`` does), and a forward pass with 16 points per agent: the ratio of
 these shows whether a pass is bound by reading the weights or by arithmetic.
 
-The α search is timed as ``estimate_g_hat`` minus the Jacobian rows at α̂ (so that
-the script follows whichever search the controller uses). The sum of the stages is
+The α search is timed in its two parts: one JVP pass at the ``alpha_grid``
+Chebyshev nodes, and the root/minimum search on their interpolant. The sum of the stages is
 not exactly the step (XLA fuses across stage boundaries
 inside the step), but the shares show which pass dominates. The script uses the
 stage functions of the controller as they are today; it is a measuring tool, not API.
@@ -54,20 +54,19 @@ def profile(n_agents: int, dtype_name: str, repeats: int) -> dict[str, Any]:
     from iddc import benchmarks
     from iddc._local import gather_neighbours, jacobian_blocks
     from iddc.control import Observation
+    from iddc.control._solvers import chebyshev_nodes, interpolated_root_or_min
     from iddc.control.iddottc import (
         Regressor,
         contraction_target,
         control_input,
         estimate_g_hat,
         freeze_gain,
-        g_from_jacobians,
         gain,
         jacobian_rows_at,
         matrix_norm,
         midpoint_jacobians,
         predicted_input,
     )
-    from iddc.control.iddottc._mean_value import _rows_directional
 
     dtype = jnp.dtype(dtype_name)
     plant = benchmarks.make("scalable_ring", n_agents=n_agents)
@@ -146,15 +145,28 @@ def profile(n_agents: int, dtype_name: str, repeats: int) -> dict[str, Any]:
 
     # ------------------------------------------------------------------- stages
     rec("stages", "prediction (34)", lambda mp, x: fn_of(mp)(*x), mparams, x_prev)
-    rec(
-        "stages", "alpha objective, one evaluation (n JVPs)",
-        lambda mp, a: _rows_directional(fn_of(mp), x_star_prev, x_prev, a, d), mparams, alpha,
-    )  # fmt: skip
+    nodes = chebyshev_nodes(ctrl.alpha_grid, dtype)
 
+    def grid_pass(mp: Any) -> jax.Array:
+        f = fn_of(mp)
+
+        def along(a: jax.Array) -> jax.Array:
+            z = x_star_prev.lerp(x_prev, jnp.full((n_agents,), a, dtype))
+            return jax.jvp(f, tuple(z), tuple(d))[1]
+
+        return target[None] - jax.vmap(along)(nodes)
+
+    rec("stages", f"alpha: residuals at {ctrl.alpha_grid} nodes (one JVP pass)", grid_pass,
+        mparams)  # fmt: skip
+    values = jax.jit(grid_pass)(mparams)
     rec(
-        "stages", "Jacobian rows at alpha + G-hat (37), (41)",
-        lambda mp, a: g_from_jacobians(jacobian_rows_at(fn_of(mp), x_star_prev, x_prev, a, mask),
-                                       b),
+        "stages", "alpha: search on the interpolant (no model)",
+        lambda v: interpolated_root_or_min(v, nodes, iterations=ctrl.alpha_refine)[0], values,
+    )  # fmt: skip
+    z_mid = Regressor(*(0.5 * (a + b) for a, b in zip(x_star_prev, x_prev, strict=True)))
+    rec(
+        "stages", "Jacobian rows at alpha + midpoint (one pass)",
+        lambda mp, a: jacobian_rows_at(fn_of(mp), x_star_prev, x_prev, a, mask, extra=z_mid),
         mparams, alpha,
     )  # fmt: skip
     rec(
@@ -163,11 +175,6 @@ def profile(n_agents: int, dtype_name: str, repeats: int) -> dict[str, Any]:
                                   index, mask, grid=ctrl.alpha_grid, refine=ctrl.alpha_refine),
         mparams,
     )  # fmt: skip
-    st = out["stages"]
-    search = st["estimate_g_hat (alpha search + rows + G-hat)"]["ms"] - st[
-        "Jacobian rows at alpha + G-hat (37), (41)"]["ms"]  # fmt: skip
-    st["alpha search (49), by difference"] = {"ms": search}
-    print(f"  stages  {'alpha search (49), by difference':48s} {search:9.3f} ms")
     gh = state.g_prev
     rec(
         "stages", f"one matrix norm ({ctrl.norm}), x4 per step",

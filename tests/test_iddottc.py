@@ -342,27 +342,74 @@ def test_chunk_size_does_not_change_results(norm):
             simulate(plant, IDDOTTC(model, chunk_size=c, norm=norm, dtype=jnp.float64), ref, 8)
             for c in (None, 5, 12, 64)
         ]
+    # Equal to rounding, amplified by 8 closed-loop steps of an untrained model: a chunk
+    # changes XLA's product shapes, hence the order of sums (the issue's bar is 1e-5).
     for other in runs[1:]:
-        np.testing.assert_allclose(other.U, runs[0].U, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(other.U, runs[0].U, rtol=0, atol=1e-7)
         np.testing.assert_allclose(
-            other.diagnostics["gain"], runs[0].diagnostics["gain"], rtol=0, atol=1e-10
+            other.diagnostics["gain"], runs[0].diagnostics["gain"], rtol=0, atol=1e-7
         )
 
 
-def test_bounded_root_or_min_matches_brute_force():
-    from iddc.control._solvers import bounded_root_or_min
+def _sine_family(n_problems=200, seed=1):
+    rng = np.random.default_rng(seed)
+    a, b, c = (jnp.asarray(rng.uniform(-3, 3, n_problems)) for _ in range(3))
+    return lambda x: jnp.sin(a * x + b) + c * x  # smooth; some have a root in (0, 1), some not
 
-    rng = np.random.default_rng(1)
-    a, b, c = (jnp.asarray(rng.uniform(-3, 3, 200)) for _ in range(3))
 
-    def signed(x):
-        return jnp.sin(a * x + b) + c * x  # smooth; some have a root in (0, 1), some not
-
-    alpha, val = bounded_root_or_min(signed, (200,), jnp.float64)
+def _brute_min_abs(signed, n_problems):
     grid = jnp.linspace(1e-6, 1 - 1e-6, 20001)
-    brute = jnp.abs(jax.vmap(lambda t: signed(jnp.full((200,), t)))(grid)).min(axis=0)
-    assert np.all(np.asarray(val) <= np.asarray(brute) + 1e-4)
-    has_root = np.asarray(brute) < 1e-3
-    assert has_root.sum() > 20 and (~has_root).sum() > 20
-    assert np.all(np.asarray(val)[has_root] < 1e-7)  # roots found to high accuracy
-    np.testing.assert_allclose(jnp.abs(signed(alpha)), val, atol=1e-12)
+    return jnp.abs(jax.vmap(lambda t: signed(jnp.full((n_problems,), t)))(grid)).min(axis=0)
+
+
+def test_interpolated_root_or_min_is_exact_for_polynomials():
+    """Values of polynomials of degree < G: the interpolant is the function itself, so
+    roots and minima come out to rounding (against numpy's roots and a dense grid)."""
+    from iddc.control._solvers import chebyshev_nodes, interpolated_root_or_min
+
+    rng = np.random.default_rng(4)
+    nodes = chebyshev_nodes(12, jnp.float64)
+    roots = rng.uniform(0.05, 0.95, 40)
+    # 40 cubics with one root each in (0, 1) and 40 positive quadratics without one
+    cubic = [np.poly1d([1.0, 0.0, 0.3]) * np.poly1d([1.0, -r]) for r in roots]
+    quad = [np.poly1d([1.0, -2 * c, c * c + 0.01 + 0.1 * rng.uniform()]) for c in roots]
+    polys = cubic + quad
+    values = jnp.asarray(np.stack([[q(float(t)) for q in polys] for t in nodes]))
+    alpha, val = interpolated_root_or_min(values, nodes)
+    alpha, val = np.asarray(alpha), np.asarray(val)
+    np.testing.assert_allclose(alpha[:40], roots, atol=1e-12)
+    assert np.all(val[:40] < 1e-13)
+    np.testing.assert_allclose(alpha[40:], roots, atol=1e-9)  # vertices of the quadratics
+    np.testing.assert_allclose(val[40:], [q(r) for q, r in zip(quad, roots, strict=True)],
+                               rtol=1e-12)  # fmt: skip
+
+
+def test_barycentric_interpolates_polynomials_exactly_and_hits_nodes():
+    from iddc.control._solvers import barycentric, chebyshev_nodes
+
+    nodes = chebyshev_nodes(9, jnp.float64)
+    assert float(nodes[0]) == pytest.approx(1e-6) and float(nodes[-1]) == pytest.approx(1 - 1e-6)
+    assert np.all(np.diff(np.asarray(nodes)) > 0)
+    coef = np.random.default_rng(0).normal(size=(5, 9))  # 5 polynomials of degree 8
+    poly = lambda x: sum(coef[:, d] * x**d for d in range(9))  # noqa: E731
+    values = jnp.stack([poly(float(t)) for t in nodes])  # (9, 5)
+    x = jnp.asarray([0.0137, 0.5, 0.77, 0.999, float(nodes[3])])
+    expect = np.array([poly(float(xi))[i] for i, xi in enumerate(x)])
+    np.testing.assert_allclose(barycentric(values, nodes, x), expect, rtol=1e-11, atol=1e-12)
+    assert float(barycentric(values, nodes, x)[4]) == float(values[3, 4])  # exact at a node
+
+
+def test_interpolated_root_or_min_converges_with_nodes():
+    from iddc.control._solvers import chebyshev_nodes, interpolated_root_or_min
+
+    signed = _sine_family()
+    brute = np.asarray(_brute_min_abs(signed, 200))
+    errors = []
+    for count in (8, 12, 16):
+        nodes = chebyshev_nodes(count, jnp.float64)
+        values = jax.vmap(lambda t: signed(jnp.full((200,), t)))(nodes)
+        alpha, _ = interpolated_root_or_min(values, nodes)
+        true = np.asarray(jnp.abs(signed(alpha)))  # the real residual at the interpolated α
+        errors.append(np.max(true - brute))
+    # geometric convergence in the number of nodes (|a| <= 3: analytic, moderate frequency)
+    assert errors[0] < 1e-2 and errors[1] < 1e-5 and errors[2] < 1e-8, errors

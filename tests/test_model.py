@@ -358,6 +358,18 @@ def test_corrupt_files_raise(siso, tmp_path):
     with pytest.raises(ModelError, match=r"version.npz.*format version 99"):
         Model.load(version)
 
+    # format version 1 stored hidden kernels transposed, (N, fan_out, fan_in): still read
+    v1 = tmp_path / "v1.npz"
+    old = {k: (np.swapaxes(v, 1, 2) if k.startswith("params.hidden.") and k.endswith(".w")
+               else v) for k, v in arrays.items()}  # fmt: skip
+    np.savez(v1, **{**old, "meta_json": np.asarray(json.dumps({**meta, "format_version": 1}))})
+    assert any(old[k].shape != arrays[k].shape for k in old if k.endswith(".w"))
+    reloaded, current = Model.load(v1), Model.load(good)
+    x = np.random.default_rng(3).normal(size=(current.graph.n_agents, current.n))
+    phi = np.zeros((current.graph.n_agents, current.graph.max_degree, current.n))
+    u = np.ones((current.graph.n_agents, current.m))
+    np.testing.assert_array_equal(reloaded.local(x, phi, u), current.local(x, phi, u))
+
     pickled = tmp_path / "pickled.npz"
     np.savez(pickled, **{**arrays, "x_mean": np.array([{"evil": 1}], dtype=object)})
     with pytest.raises(ModelError, match=r"pickled.npz"):

@@ -31,10 +31,8 @@ G_PADDED = Graph.from_edges(
 )
 CHANGED = (0, 3)
 #: Random states are harsher than closed-loop ones (large errors, strongly nonlinear
-#: model): there the α search runs to convergence, so that what is compared is the
-#: implementation, not the controller's iteration count (closed-loop states use the
-#: defaults).
-CONVERGED = {"alpha_refine": 40}
+#: model); the controller's defaults (12 Chebyshev nodes) are used for both.
+CONVERGED: dict = {}
 
 
 def padded_kw(norm):
@@ -157,11 +155,13 @@ def embed_model(small, big, agents):
     neighbour slots): the extra slot's columns keep ``big``'s garbage."""
     cols = np.r_[0 : 2 + 2 * small.d_max, 2 + 2 * big.d_max : big.p]  # y, real slots, u
 
-    def put(big_leaf, small_leaf, columns):
+    def put(big_leaf, small_leaf, columns, axis=-1):
+        """Agents' rows of ``small_leaf`` into ``big_leaf``; with ``columns`` only the
+        real regressor columns, which lie along ``axis`` of each agent's array."""
         out, src = np.array(big_leaf), np.asarray(small_leaf)
         for a in agents:
             if columns:
-                out[a][..., cols] = src[a]
+                np.moveaxis(out[a], axis, -1)[..., cols] = np.moveaxis(src[a], axis, -1)
             else:
                 out[a] = src[a]
         return jnp.asarray(out)
@@ -169,7 +169,7 @@ def embed_model(small, big, agents):
     params = {
         "linear": put(big.params["linear"], small.params["linear"], True),
         "hidden": [
-            {"w": put(bl["w"], sl["w"], k == 0), "b": put(bl["b"], sl["b"], False)}
+            {"w": put(bl["w"], sl["w"], k == 0, axis=0), "b": put(bl["b"], sl["b"], False)}
             for k, (bl, sl) in enumerate(
                 zip(big.params["hidden"], small.params["hidden"], strict=True)
             )

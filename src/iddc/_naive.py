@@ -13,12 +13,12 @@ length ``n + n d_i + m``):
   of the stacked parameters (:mod:`iddc.model._network`), the Jacobian analytic
   (a backward sweep through the MLP, directional derivatives by a forward sweep);
 - (49): for every output row j, α_ij minimises ``|t_ij − ∇f̂_ij(ẑ_ij(α)) · d_i|``
-  on (0, 1): the controller's grid of ``alpha_grid`` points picks the bracket (the
-  same rule as the controller's search, see :func:`_alpha_rule`), then SciPy solves
+  on (0, 1): the controller's ``alpha_grid`` Chebyshev nodes pick the bracket (the
+  same rule as the controller's search), then SciPy solves
   it to ``ALPHA_XATOL``: :func:`scipy.optimize.brentq` where the residual changes
   sign, :func:`scipy.optimize.minimize_scalar` (bounded Brent) elsewhere. The
-  controller's fixed iteration counts (``alpha_refine``) are not used: this is the
-  converged answer;
+  controller solves on the nodes' polynomial interpolant with a fixed iteration
+  count (``alpha_refine``); this is the converged answer on the true residual;
 - (42): the spectral norm exactly (dense for small systems, ARPACK on the sparse
   matrix otherwise), where the batched step may use power iteration;
 - (47): the Tikhonov-filtered SVD solve of the controller, with ``numpy.linalg.svd``.
@@ -176,7 +176,7 @@ class NaiveIDDOTTC:
         f64 = lambda a: np.asarray(a, dtype=float)  # noqa: E731
         arrays = {
             "linear": f64(model.params["linear"]),
-            "w": [f64(layer["w"]) for layer in model.params["hidden"]],
+            "w": [f64(layer["w"]).swapaxes(1, 2) for layer in model.params["hidden"]],  # (out, in)
             "b": [f64(layer["b"]) for layer in model.params["hidden"]],
             "out": f64(model.params["out"]["w"]),
             "x_mean": f64(model.x_mean),
@@ -224,36 +224,21 @@ class NaiveIDDOTTC:
         def grid_values(pts: np.ndarray) -> np.ndarray:  # signed residuals (G, n)
             return target - a.net.directional(x_star + pts[:, None] * line, d)
 
-        rule = _alpha_rule()
         alphas = np.empty(self.n)
         for j in range(self.n):
-            if rule == "root_or_min":
-                alphas[j] = self._root_or_min(lambda al, j=j: signed(al, j), grid_values, j)
-            else:
-                alphas[j] = self._grid_min(lambda al, j=j: abs(signed(al, j)), grid_values, j)
+            alphas[j] = self._root_or_min(lambda al, j=j: signed(al, j), grid_values, j)
         return alphas
 
-    def _grid_min(self, f: Any, grid_values: Any, j: int) -> float:
-        """``bounded_scalar_min``'s rule: the best of ``alpha_grid`` cell midpoints, then
-        the minimum of |r| within one cell either side (bounded Brent)."""
-        grid = self.ctrl.alpha_grid
-        pts = (np.arange(grid) + 0.5) / grid
-        vals = np.abs(grid_values(pts)[:, j])
-        best = int(np.argmin(vals))
-        lo = min(max(pts[best] - 1.0 / grid, _EPS_ALPHA), 1 - _EPS_ALPHA)
-        hi = min(max(pts[best] + 1.0 / grid, _EPS_ALPHA), 1 - _EPS_ALPHA)
-        res = minimize_scalar(f, bounds=(lo, hi), method="bounded", options={"xatol": ALPHA_XATOL})
-        cand, fc = [float(res.x), lo, hi], [float(res.fun), f(lo), f(hi)]
-        k = int(np.argmin(fc))
-        return cand[k] if fc[k] <= vals[best] else float(pts[best])
-
     def _root_or_min(self, r: Any, grid_values: Any, j: int) -> float:
-        """``bounded_root_or_min``'s rule: on a grid over [eps, 1 − eps] (ends included),
-        the sign change of r whose ends are nearest zero, solved exactly (Brent's root
-        finder); without one, the minimum of |r| within one grid step of the best grid
-        point (bounded Brent). The best grid point stays a candidate."""
+        """The controller's rule (:func:`~iddc.control._solvers.root_or_min`) on the true
+        residual: on ``alpha_grid`` Chebyshev nodes over [eps, 1 − eps], the sign change
+        of r whose ends are nearest zero, solved exactly (Brent's root finder); without
+        one, the minimum of |r| between the best node's neighbours (bounded Brent).
+        The best node stays a candidate. (The controller solves the same problem on
+        the nodes' interpolant.)"""
         grid = self.ctrl.alpha_grid
-        pts = np.linspace(_EPS_ALPHA, 1 - _EPS_ALPHA, grid)
+        t = 0.5 * (1.0 - np.cos(np.pi * np.arange(grid) / (grid - 1)))
+        pts = _EPS_ALPHA + (1.0 - 2.0 * _EPS_ALPHA) * t
         vals = grid_values(pts)[:, j]
         absv = np.abs(vals)
         best = int(np.argmin(absv))
@@ -263,9 +248,7 @@ class NaiveIDDOTTC:
             q = int(np.argmin(score))
             cand = brentq(r, pts[q], pts[q + 1], xtol=ALPHA_XATOL, rtol=4 * np.finfo(float).eps)
         else:
-            h = 1.0 / (grid - 1)
-            lo = min(max(pts[best] - h, _EPS_ALPHA), 1 - _EPS_ALPHA)
-            hi = min(max(pts[best] + h, _EPS_ALPHA), 1 - _EPS_ALPHA)
+            lo, hi = pts[max(best - 1, 0)], pts[min(best + 1, grid - 1)]
             cand = minimize_scalar(
                 lambda al: abs(r(al)), bounds=(lo, hi), method="bounded",
                 options={"xatol": ALPHA_XATOL},
@@ -438,16 +421,6 @@ class NaiveIDDOTTC:
             y_hat=y_hat,
         )
         return U, new
-
-
-def _alpha_rule() -> str:
-    """Which α search the controller uses: ``"root_or_min"`` (sign changes solved as
-    roots, :func:`~iddc.control._solvers.bounded_root_or_min`) or ``"grid_min"``
-    (minimum of |r| around the best cell midpoint, ``bounded_scalar_min``). The two
-    differ only in which grid bracket they refine when |r| has several minima."""
-    from .control.iddottc import _mean_value
-
-    return "root_or_min" if hasattr(_mean_value, "bounded_root_or_min") else "grid_min"
 
 
 def _check_options(controller: Any) -> None:

@@ -11,10 +11,12 @@
     Minimise many independent scalar functions on (0, 1) at once: a uniform grid
     and then golden-section search in the bracket around the best grid point (the
     Theorem 2 monitor's true mean-value points).
-``bounded_root_or_min``
-    The same for ``|r(α)|`` with r smooth and signed: Illinois steps where r changes
-    sign, golden-section steps elsewhere; about half the passes of the above for the
-    mean-value coefficients α̂ of (49).
+``interpolated_root_or_min``
+    The same for ``|r(α)|`` with r smooth and signed, from r's values at Chebyshev
+    nodes only: Illinois steps where r changes sign, golden-section steps elsewhere,
+    on the polynomial interpolant (:func:`barycentric`), so that the refinement
+    needs no further evaluations of r (the mean-value coefficients α̂ of (49): one
+    batched pass of the model instead of one per refinement step).
 """
 
 from __future__ import annotations
@@ -27,9 +29,11 @@ import jax.numpy as jnp
 from .._local import LocalFn
 
 __all__ = [
-    "bounded_root_or_min",
+    "barycentric",
     "bounded_scalar_min",
+    "chebyshev_nodes",
     "input_jacobian",
+    "interpolated_root_or_min",
     "invert_local",
     "with_dtype",
 ]
@@ -199,91 +203,148 @@ def bounded_scalar_min(
     return alpha, jnp.minimum(value, grid_best)
 
 
-def bounded_root_or_min(
-    signed: Callable[[jax.Array], jax.Array],
-    shape: tuple[int, ...],
-    dtype: jnp.dtype,
-    *,
-    grid: int = 12,
-    iterations: int = 8,
-    eps: float = 1e-6,
-    shared: Callable[[jax.Array], jax.Array] | None = None,
-) -> tuple[jax.Array, jax.Array]:
-    """Minimise ``|r_p(α)|`` over α ∈ (0, 1) for many independent smooth scalar
-    residuals at once, using that the minimum is usually a root.
+def chebyshev_nodes(count: int, dtype: jnp.dtype, *, eps: float = 1e-6) -> jax.Array:
+    """``count`` Chebyshev points of the second kind on ``[eps, 1 − eps]``, increasing
+    (both ends included): the nodes on which polynomial interpolation of a smooth
+    function is well conditioned (Lebesgue constant ~ (2/π) log count)."""
+    g = jnp.arange(count, dtype=dtype)
+    t = 0.5 * (1.0 - jnp.cos(jnp.pi * g / (count - 1)))
+    return eps + (1.0 - 2.0 * eps) * t
 
-    A grid of ``grid`` points (endpoints included) is searched for sign changes of
-    ``r``; where there is one, ``iterations`` Illinois (modified regula falsi) steps
-    converge superlinearly to the root in the interval whose ends are closest to
-    zero; elsewhere the same number of golden-section steps refine the minimum of
-    ``|r|`` around the best grid point. Each step is one evaluation
-    of ``signed`` for all problems, so the cost is ``grid + iterations`` passes
-    (``grid`` of them through ``shared``, which evaluates every problem at one α).
-    Returns ``(alpha, |r(alpha)|)``.
+
+def barycentric(values: jax.Array, nodes: jax.Array, x: jax.Array) -> jax.Array:
+    """The polynomial through ``(nodes, values)`` at x, for many problems at once.
+
+    ``values`` (G, *shape) at the G :func:`chebyshev_nodes` (any affine image of
+    them), ``x`` of ``shape`` (one abscissa per problem). The second barycentric
+    formula with the weights ``(−1)^g`` (halved at the ends) of Chebyshev points of
+    the second kind: O(G) per point, backward stable, exact at the nodes.
     """
-    pts = jnp.linspace(eps, 1 - eps, grid, dtype=dtype)
-    at_all = shared if shared is not None else (lambda a: signed(jnp.full(shape, a, dtype)))
-    vals = jax.vmap(at_all)(pts)  # (grid, *shape), signed
-    absv = jnp.abs(vals)
-    best = jnp.argmin(absv, axis=0)
+    count = nodes.shape[0]
+    w = jnp.where(jnp.arange(count) % 2 == 0, 1.0, -1.0).astype(values.dtype)
+    w = w.at[0].multiply(0.5).at[-1].multiply(0.5)
+    expand = (count,) + (1,) * x.ndim
+    diff = x[None] - nodes.reshape(expand)
+    hit = diff == 0
+    c = w.reshape(expand) / jnp.where(hit, 1.0, diff)
+    p = jnp.sum(c * values, axis=0) / jnp.sum(c, axis=0)
+    at_node = jnp.take_along_axis(values, jnp.argmax(hit, axis=0)[None], axis=0)[0]
+    return jnp.where(jnp.any(hit, axis=0), at_node, p)
+
+
+def _barycentric_matrix(nodes: jax.Array, x: jax.Array) -> jax.Array:
+    """(len(x), G) matrix P with ``P @ values = barycentric(values, nodes, x)``."""
+    count = nodes.shape[0]
+    eye = jnp.eye(count, dtype=nodes.dtype)
+    return jax.vmap(lambda xi: barycentric(eye, nodes, jnp.full((count,), xi)))(x)
+
+
+def interpolated_root_or_min(
+    values: jax.Array, nodes: jax.Array, *, iterations: int = 4, subdivisions: int = 16
+) -> tuple[jax.Array, jax.Array]:
+    """Minimise ``|r_p(α)|`` between the first and last node for many independent
+    smooth signed residuals, from their values at Chebyshev nodes only.
+
+    ``values`` (G, *shape) are ``r`` at the :func:`chebyshev_nodes` ``nodes``. The
+    search runs on the polynomial interpolant ``p`` of the values
+    (:func:`barycentric`), so it needs no further evaluations of r:
+
+    1. on the nodes: where r changes sign between consecutive nodes, the interval
+       whose ends are closest to zero is kept (any root beats no root); elsewhere
+       the two cells around the node of least |r|;
+    2. the interpolant on a fine grid (each cell cut into ``subdivisions``; one
+       matrix product for all problems) narrows that to one fine cell;
+    3. ``iterations`` safeguarded Newton steps on the interpolant: on p (bisection
+       when a step leaves the bracket) for a root, on p' (from a parabola through
+       three fine points) for a minimum of |p| without a root.
+
+    The best node and the best fine point stay candidates. For a function analytic
+    near the interval the interpolant converges geometrically in G, Newton
+    quadratically. Returns ``(alpha, |p(alpha)|)``, both of shape ``shape``.
+    """
+    count = nodes.shape[0]
+    shape = values.shape[1:]
+    flat = values.reshape(count, -1)  # (G, K)
+    dtype = flat.dtype
+    cols = jnp.arange(flat.shape[1])
     take = lambda a, i: jnp.take_along_axis(a, i[None], axis=0)[0]  # noqa: E731
-    f_best = take(vals, best)
-    # the sign-change interval whose ends are closest to zero (any root beats no root)
-    change = vals[:-1] * vals[1:] < 0  # (grid - 1, *shape)
+    absv = jnp.abs(flat)
+    best = jnp.argmin(absv, axis=0)
+    change = flat[:-1] * flat[1:] < 0
     score = jnp.where(change, jnp.minimum(absv[:-1], absv[1:]), jnp.inf)
     pair = jnp.argmin(score, axis=0)
     bracketed = jnp.any(change, axis=0)
-    # Illinois state: root in [a, b] with f(a) f(b) < 0
-    a, b = pts[pair], pts[pair + 1]
-    fa, fb = take(vals, pair), take(vals, pair + 1)
-    # golden state around the best grid point
-    g = (jnp.sqrt(5.0) - 1) / 2
-    h = 1.0 / (grid - 1)
-    ga = jnp.clip(pts[best] - h, eps, 1 - eps)
-    gb = jnp.clip(pts[best] + h, eps, 1 - eps)
-    gc, gd = gb - g * (gb - ga), ga + g * (gb - ga)
-    f_gc = jnp.abs(signed(gc))
-    f_gd = jnp.abs(signed(gd))
+
+    # 2. the interpolant on the fine grid (node q is fine point q * subdivisions)
+    sub = subdivisions
+    frac = jnp.arange(sub, dtype=dtype) / sub
+    fine = jnp.concatenate(
+        [(nodes[:-1, None] + frac[None] * (nodes[1:] - nodes[:-1])[:, None]).ravel(), nodes[-1:]]
+    )
+    n_fine = fine.shape[0]
+    vf = _barycentric_matrix(nodes, fine) @ flat  # (M, K)
+    vf = vf.at[::sub].set(flat)  # exactly the node values at the nodes
+    # bracketed: the sign change in the chosen cell whose ends are nearest zero
+    win = pair[None] * sub + jnp.arange(sub + 1)[:, None]  # (sub + 1, K)
+    wv = vf[win, cols]
+    wchange = wv[:-1] * wv[1:] < 0
+    wscore = jnp.where(wchange, jnp.minimum(jnp.abs(wv[:-1]), jnp.abs(wv[1:])), jnp.inf)
+    fpair = take(win, jnp.argmin(wscore, axis=0))
+    ra, rb = fine[fpair], fine[jnp.minimum(fpair + 1, n_fine - 1)]
+    fra, frb = vf[fpair, cols], vf[jnp.minimum(fpair + 1, n_fine - 1), cols]
+    # unbracketed: the fine point of least |p| within the cells around the best node
+    win2 = jnp.clip((best[None] - 1) * sub + jnp.arange(2 * sub + 1)[:, None], 0, n_fine - 1)
+    fbest = take(win2, jnp.argmin(jnp.abs(vf[win2, cols]), axis=0))
+    lo_i, hi_i = jnp.maximum(fbest - 1, 0), jnp.minimum(fbest + 1, n_fine - 1)
+    ma, mb = fine[lo_i], fine[hi_i]
+
+    def p(x: jax.Array) -> jax.Array:
+        return barycentric(flat, nodes, x)
+
+    def dp(x: jax.Array) -> tuple[jax.Array, jax.Array]:  # p, p'
+        return jax.jvp(p, (x,), (jnp.ones_like(x),))
+
+    def d2p(x: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:  # p, p', p''
+        (f, d1), (_, d2) = jax.jvp(dp, (x,), (jnp.ones_like(x),))
+        return f, d1, d2
+
+    # starting points: regula falsi in the fine bracket; the vertex of the parabola
+    # through the three fine points around the best one
+    denom = frb - fra
+    x_root = jnp.where(denom != 0, rb - frb * (rb - ra) / jnp.where(denom != 0, denom, 1.0), rb)
+    f0, f1, f2 = vf[lo_i, cols], vf[fbest, cols], vf[hi_i, cols]
+    x0, x1, x2 = ma, fine[fbest], mb
+    num = (x1 - x0) ** 2 * (f1 - f2) - (x1 - x2) ** 2 * (f1 - f0)
+    den = (x1 - x0) * (f1 - f2) - (x1 - x2) * (f1 - f0)
+    x_min = jnp.where(den != 0, x1 - 0.5 * num / jnp.where(den != 0, den, 1.0), x1)
+    x_min = jnp.clip(x_min, ma, mb)
+    ratio = lambda u, v: jnp.where(v != 0, u / jnp.where(v != 0, v, 1.0), 0.0)  # noqa: E731
 
     def body(_: int, carry: tuple) -> tuple:
-        a, b, fa, fb, ga, gb, gc, gd, f_gc, f_gd = carry
-        denom = fb - fa
-        x_ill = jnp.where(denom != 0, b - fb * (b - a) / jnp.where(denom != 0, denom, 1.0), b)
-        x_ill = jnp.clip(x_ill, jnp.minimum(a, b), jnp.maximum(a, b))
-        gleft = f_gc < f_gd
-        ga2 = jnp.where(gleft, ga, gc)
-        gb2 = jnp.where(gleft, gd, gb)
-        g_new = jnp.where(gleft, gb2 - g * (gb2 - ga2), ga2 + g * (gb2 - ga2))
-        fx = signed(jnp.where(bracketed, x_ill, g_new))
-        # Illinois update
-        swap = fx * fb < 0
-        a_n = jnp.where(swap, b, a)
-        fa_n = jnp.where(swap, fb, fa * 0.5)
-        b_n, fb_n = x_ill, fx
-        # golden update
-        afx = jnp.abs(fx)
-        gc2 = jnp.where(gleft, g_new, gd)
-        gd2 = jnp.where(gleft, gc, g_new)
-        f_gc2 = jnp.where(gleft, afx, f_gd)
-        f_gd2 = jnp.where(gleft, f_gc, afx)
-        keep = lambda new, old: jnp.where(bracketed, new, old)  # noqa: E731
-        keepg = lambda new, old: jnp.where(bracketed, old, new)  # noqa: E731
-        return (
-            keep(a_n, a), keep(b_n, b), keep(fa_n, fa), keep(fb_n, fb),
-            keepg(ga2, ga), keepg(gb2, gb), keepg(gc2, gc), keepg(gd2, gd),
-            keepg(f_gc2, f_gc), keepg(f_gd2, f_gd),
-        )  # fmt: skip
+        xr, a, b, fa, xm, best_x, best_f = carry
+        # root: Newton on p, bisection when the step leaves the bracket [a, b]
+        fx, dfx = dp(xr)
+        left = fx * fa < 0  # the root is in [a, xr]
+        a2, b2 = jnp.where(left, a, xr), jnp.where(left, xr, b)
+        fa2 = jnp.where(left, fa, fx)
+        xn = xr - ratio(fx, dfx)
+        xr2 = jnp.where((xn >= jnp.minimum(a2, b2)) & (xn <= jnp.maximum(a2, b2)) & (dfx != 0),
+                        xn, 0.5 * (a2 + b2))  # fmt: skip
+        # minimum of |p| without a root: Newton on p'
+        fm, d1, d2 = d2p(xm)
+        xm2 = jnp.clip(xm - ratio(d1, d2), ma, mb)
+        # the best point evaluated so far (Newton may overshoot once converged)
+        fnow = jnp.abs(jnp.where(bracketed, fx, fm))
+        xnow = jnp.where(bracketed, xr, xm)
+        better = fnow < best_f
+        return (xr2, a2, b2, fa2, xm2, jnp.where(better, xnow, best_x),
+                jnp.where(better, fnow, best_f))  # fmt: skip
 
-    carry = (a, b, fa, fb, ga, gb, gc, gd, f_gc, f_gd)
-    a, b, fa, fb, ga, gb, gc, gd, f_gc, f_gd = jax.lax.fori_loop(0, iterations, body, carry)
-    # (the Illinois end ``a`` is left out: its stored value may have been halved)
-    cand = jnp.stack([pts[best], b, gc, gd])
-    fcand = jnp.stack([
-        jnp.abs(f_best),
-        jnp.where(bracketed, jnp.abs(fb), jnp.inf),
-        jnp.where(bracketed, jnp.inf, f_gc),
-        jnp.where(bracketed, jnp.inf, f_gd),
-    ])  # fmt: skip
+    x_start = jnp.where(bracketed, x_root, x_min)
+    carry = (x_root, ra, rb, fra, x_min, x_start, jnp.abs(p(x_start)))
+    xr, _, _, _, xm, best_x, best_f = jax.lax.fori_loop(0, iterations, body, carry)
+    x_last = jnp.where(bracketed, xr, xm)  # the last step's result is not evaluated yet
+    cand = jnp.stack([nodes[best], fine[fbest], best_x, x_last])
+    fcand = jnp.abs(jnp.stack([take(flat, best), vf[fbest, cols], best_f, p(x_last)]))
     pick = jnp.argmin(fcand, axis=0)
-    alpha = jnp.take_along_axis(cand, pick[None], axis=0)[0]
-    return alpha, jnp.abs(signed(alpha))
+    return take(cand, pick).reshape(shape), take(fcand, pick).reshape(shape)

@@ -30,7 +30,7 @@ def _features_one(params_i: Any, x_mean: jax.Array, x_scale: jax.Array, mask: ja
     h = v
     act = _network.ACTIVATIONS[activation]
     for layer in params_i["hidden"]:
-        h = act(h @ layer["w"].T + layer["b"])
+        h = act(h @ layer["w"] + layer["b"])
     return jnp.concatenate([h[0] - h[1], v[0] - v[1]])
 
 

@@ -29,7 +29,9 @@ if TYPE_CHECKING:
     from ._model import Model
 
 FORMAT = "iddc.model"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+#: Versions this iddc reads: 1 stored hidden weights as (N, fan_out, fan_in).
+_READABLE_VERSIONS = (1, 2)
 _ARRAYS = ("x_mean", "x_scale", "y_scale", "u_lower", "u_upper")
 
 
@@ -85,11 +87,16 @@ def _read(path: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         raise ModelError(f"model file {str(path)!r}: meta_json is not valid JSON: {exc}") from exc
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise ModelError(f"model file {str(path)!r} is not an iddc model (no format {FORMAT!r})")
-    if meta.get("format_version") != FORMAT_VERSION:
+    version = meta.get("format_version")
+    if isinstance(version, bool) or version not in _READABLE_VERSIONS:
         raise ModelError(
-            f"model file {str(path)!r} has format version {meta.get('format_version')!r}; this "
-            f"iddc reads version {FORMAT_VERSION}"
+            f"model file {str(path)!r} has format version {version!r}; this iddc reads "
+            f"versions {list(_READABLE_VERSIONS)}"
         )
+    if version == 1:  # hidden kernels were stored (N, fan_out, fan_in)
+        for k in [k for k in arrays if k.startswith("params.hidden.") and k.endswith(".w")]:
+            if arrays[k].ndim == 3:
+                arrays[k] = np.ascontiguousarray(np.swapaxes(arrays[k], 1, 2))
     return meta, arrays
 
 

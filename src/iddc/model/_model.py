@@ -81,8 +81,8 @@ class Model(eqx.Module):
     n, m : int
         Output and input dimension per agent.
     params : dict
-        Stacked parameters: ``linear`` (N, n, p), ``hidden[k].w`` / ``.b`` and
-        ``out.w`` (N, n, h_last).
+        Stacked parameters: ``linear`` (N, n, p), ``hidden[k].w`` (N, fan_in,
+        fan_out) and ``.b`` (N, fan_out), ``out.w`` (N, n, h_last).
     x_mean, x_scale : Array, shape (N, p)
         Input normalisation (padding columns: 0 and 1).
     y_scale : Array, shape (N, n)

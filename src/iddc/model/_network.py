@@ -18,7 +18,13 @@ exact zero, with the derivative left untouched, so ``f̂_i(0, 0, 0) = 0`` holds
 bitwise.
 
 Parameters are stored *stacked*: every leaf has a leading axis of length N, and every
-function here is written for one agent and ``jax.vmap``-ed over that axis.
+function here is written for one agent and ``jax.vmap``-ed over that axis. Hidden
+weights are stored as kernels ``(N, fan_in, fan_out)`` and applied as ``h @ w``: the
+vmapped product then contracts the kernel's middle axis, which XLA's CPU backend runs
+2–4× faster than the ``h @ w.T`` of an ``(N, fan_out, fan_in)`` layout once a pass
+carries more than one row per agent (grid points, tangents; measured in
+``benchmarks/profile_step.py``). Model files of format version 1 stored the
+transposed layout and are read by transposing.
 """
 
 from __future__ import annotations
@@ -66,9 +72,9 @@ def init_params(
     layers = []
     for fan_in, fan_out in itertools.pairwise(sizes):
         lim = 1.0 / np.sqrt(fan_in)
-        w = rng.uniform(-lim, lim, (n_agents, fan_out, fan_in))
+        w = rng.uniform(-lim, lim, (n_agents, fan_out, fan_in))  # drawn (out, in): v1's draw
         b = rng.uniform(-lim, lim, (n_agents, fan_out))
-        layers.append({"w": jnp.asarray(w, dtype), "b": jnp.asarray(b, dtype)})
+        layers.append({"w": jnp.asarray(np.swapaxes(w, 1, 2), dtype), "b": jnp.asarray(b, dtype)})
     lim = OUTPUT_INIT_SCALE / np.sqrt(sizes[-1])
     out = rng.uniform(-lim, lim, (n_agents, n, sizes[-1]))
     return {
@@ -83,7 +89,7 @@ def param_shapes(n_agents: int, p: int, n: int, hidden: Sequence[int]) -> dict[s
     sizes = (p, *hidden)
     shapes = {"linear": (n_agents, n, p), "out.w": (n_agents, n, sizes[-1])}
     for k, (fan_in, fan_out) in enumerate(itertools.pairwise(sizes)):
-        shapes[f"hidden.{k}.w"] = (n_agents, fan_out, fan_in)
+        shapes[f"hidden.{k}.w"] = (n_agents, fan_in, fan_out)
         shapes[f"hidden.{k}.b"] = (n_agents, fan_out)
     return shapes
 
@@ -119,7 +125,7 @@ def _z(params_i: Params, v: jax.Array, act: Callable[[jax.Array], jax.Array]) ->
     """``W v + MLP(v)`` for one agent; v (B, p) -> (B, n)."""
     h = v
     for layer in params_i["hidden"]:
-        h = act(h @ layer["w"].T + layer["b"])
+        h = act(h @ layer["w"] + layer["b"])
     return h @ params_i["out"]["w"].T + v @ params_i["linear"].T
 
 

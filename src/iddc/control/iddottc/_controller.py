@@ -12,6 +12,7 @@ prediction             ``model.local`` at x(k−1)                    (34), (36)
 desired contraction    :func:`contraction_target`                   (42)
 predicted input        :func:`predicted_input`                      (43)
 midpoint Jacobians     :func:`midpoint_jacobians`                   (44)
+                       (in the same model pass as the rows at α̂)
 gain                   :func:`gain`                                 (45)–(47)
 control                :func:`control_input`                        (33), (35), (48)
 tolerance check        :func:`freeze_gain`                          III-D
@@ -50,11 +51,18 @@ from .._adaptation import (
     check_adaptation,
 )
 from .._base import Controller, Observation
+from .._solvers import chebyshev_nodes
 from ._compensation import compensated_reference_input, filtered_residual
 from ._contraction import contraction_target, matrix_norm
-from ._gain import gain, initial_gain, midpoint_jacobians, predicted_input
+from ._gain import gain, initial_gain, midpoint, predicted_input
 from ._law import control_input, freeze_gain
-from ._mean_value import Regressor, estimate_g_hat_rows, g_hat_tangent
+from ._mean_value import (
+    Regressor,
+    g_hat_tangent,
+    residuals_at_nodes,
+    rows_at_alpha,
+    search_alpha,
+)
 from ._reference_input import reference_input
 
 __all__ = ["IDDOTTC", "IDDOTTCState"]
@@ -117,9 +125,13 @@ class IDDOTTC(Controller):
     norm : {"global", "local"}
         Spectral norm of the whole system in (42) (the paper, needs every agent's
         data) or the decentralised block-row ∞-norm (ALGORITHM.md §4.5).
-    alpha_grid, alpha_refine : int
-        Grid points and refinement steps (Illinois where the residual changes sign,
-        golden section elsewhere) of the α̂ search on (0, 1).
+    alpha_grid : int, default 16
+        Chebyshev nodes of the α̂ search on (0, 1): one batched model pass evaluates
+        every row's residual at all of them (see :mod:`._mean_value`).
+    alpha_refine : int, default 4
+        Safeguarded Newton steps on the nodes' polynomial interpolant (on the
+        residual where it changes sign, on its derivative elsewhere), after a fine
+        grid on the interpolant: arithmetic only, no model passes.
     iterations : int
         Levenberg–Marquardt iterations of the reference-input solve (32).
     rcond : float
@@ -196,8 +208,8 @@ class IDDOTTC(Controller):
         eps: Any = 1e-3,
         feedback: str = "predicted",
         norm: str = "global",
-        alpha_grid: int = 12,
-        alpha_refine: int = 8,
+        alpha_grid: int = 16,
+        alpha_refine: int = 4,
         iterations: int = 20,
         rcond: float = 1e-6,
         power_iterations: int = 60,
@@ -246,7 +258,6 @@ class IDDOTTC(Controller):
                 raise ParameterError(f"{label_} must be an integer >= {low}; got {v!r}")
         for name_, v, interval in (
             ("rcond", rcond, "(0, 1)"),
-            ("residual_filter", residual_filter, "[0, 1)"),
             ("forgetting", forgetting, "(0.5, 1]"),
             ("adapt_rate", adapt_rate, "(0, 1)"),
         ):
@@ -256,7 +267,7 @@ class IDDOTTC(Controller):
             raise ParameterError(f"rcond must lie in (0, 1); got {rcond!r}")
         if compensation not in (None, "residual"):
             raise ParameterError(f"compensation must be None or 'residual'; got {compensation!r}")
-        if not (0.0 <= residual_filter < 1.0):
+        if _real(residual_filter) is None or not (0.0 <= residual_filter < 1.0):
             raise ParameterError(f"residual_filter must lie in [0, 1); got {residual_filter!r}")
         check_adaptation(adaptation, model, forgetting, adapt_rate)
         if chunk_size is not None and (
@@ -302,11 +313,20 @@ class IDDOTTC(Controller):
     @classmethod
     def plus(cls, model: AgentMap, **overrides: Any) -> IDDOTTC:
         """The best combination measured (see the README): the paper's law with
-        residual compensation (ALGORITHM.md §6) and measured feedback."""
+        measured feedback and residual compensation (ALGORITHM.md §6), the residual
+        filtered with ``residual_filter=0.8``.
+
+        The filter was chosen on ``ring4_siso``, ``coupled_mimo`` and
+        ``mfac_net_siso`` (seed 0, 300 steps): at 1 % and 5 % measurement noise it
+        cut the steady RMSE by 1.6–8× against the unfiltered residual (which feeds
+        each sample's noise straight back), for a small loss without noise (steady
+        RMSE 4e-4 → 1e-3 on ``ring4_siso``, where the oracle is at 1e-8).
+        """
         kwargs: dict[str, Any] = {
             "feedback": "measured",
             "norm": "global",
             "compensation": "residual",
+            "residual_filter": 0.8,
             "label": "plus",
         }
         kwargs.update(overrides)
@@ -419,9 +439,23 @@ class IDDOTTC(Controller):
         y_star = ref[k]
         nb = lambda Y: gather_neighbours(index, mask, Y)  # noqa: E731
 
-        # (34): prediction Ŷ(k) = f̂(x(k−1)); at k = 0 the preset y(0) is known.
+        # Model pass 1 (ALGORITHM.md §4.3): along the line from x̂*(k−1) to x(k−1), the
+        # directional derivatives h(α_g) = ∇f̂(ẑ(α_g)) · d of (49) at the Chebyshev nodes,
+        # and the prediction (34) Ŷ(k) = f̂(x(k−1)) as one more point of the same pass.
         x_prev = Regressor(state.y_prev, nb(state.y_prev), state.u_prev)
-        f_prev = fn(*x_prev)
+        r_prev = ref[jnp.maximum(k - 1, 0)]
+        x_star_prev = Regressor(r_prev, nb(r_prev), state.u_star_prev)
+        d = g_hat_tangent(state.e_prev, state.b_prev, support, smask, index, mask)
+        nodes = chebyshev_nodes(self.alpha_grid, self.dtype)
+
+        def nodes_work(f: Any, xs: Any, xp: Any, dd: Any) -> Any:
+            h, fx = residuals_at_nodes(f, Regressor(*xs), Regressor(*xp), Regressor(*dd), nodes)
+            return jnp.moveaxis(h, 0, 1), fx  # agents first, for the chunks
+
+        h_nodes, f_prev = self._per_agent(
+            state, fn, nodes_work, tuple(x_star_prev), tuple(x_prev), tuple(d)
+        )
+        # at k = 0 the preset y(0) is known
         y_hat = jnp.where(k >= 1, f_prev, y)
 
         # §6 residual compensation: r̄(k) from y(k) − f̂(x(k−1)). The predicted timing
@@ -437,22 +471,41 @@ class IDDOTTC(Controller):
         r_used = residual if self.feedback == "measured" else state.residual
         y_fb = y if self.feedback == "measured" else y_hat
 
-        # (39), (40), (49): Ĝ(k−1) against Y(k) (measured mode, and k−1 = 0) or Ŷ(k).
+        # (39), (40), (49): α̂(k−1) against Y(k) (measured mode, and k−1 = 0) or Ŷ(k),
+        # on the nodes' interpolant (no model pass).
         use_meas = (self.feedback == "measured") | (k == 1)
         target_err = jnp.where(use_meas, y, y_hat) - y_star
-        r_prev = ref[jnp.maximum(k - 1, 0)]
-        x_star_prev = Regressor(r_prev, nb(r_prev), state.u_star_prev)
-        d = g_hat_tangent(state.e_prev, state.b_prev, support, smask, index, mask)
+        alpha = search_alpha(
+            target_err[None] - jnp.moveaxis(h_nodes, 1, 0), nodes, self.alpha_refine
+        )
 
-        def g_hat_work(f: Any, xs: Any, xp: Any, dd: Any, b: Any, te: Any, mk: Any) -> Any:
-            return estimate_g_hat_rows(
-                f, Regressor(*xs), Regressor(*xp), Regressor(*dd), b, te, mk,
-                grid=self.alpha_grid, refine=self.alpha_refine,
-            )[:2]  # fmt: skip
+        # (32) online when compensating or adapting; (43): Û(k); the midpoint ž(k) of (44).
+        u_star_k = state.u_star[k]
+        if self.compensation == "residual" or self.adaptation is not None:
+            # (32) again, online: against y*(k+1) − r̄ and/or with the adapted model
+            u_star_k = compensated_reference_input(
+                fn, y_star, ref[k + 1], r_used, u_star_k, lo, hi, index, mask,
+                iterations=max(5, self.iterations // 2),
+            )  # fmt: skip
+        u_pred = predicted_input(
+            u_star_k, state.b_prev, state.e_prev, state.b_prev2, state.e_prev2,
+            support, smask, lo, hi,
+        )  # fmt: skip
+        x_star_k = Regressor(y_star, nb(y_star), u_star_k)
+        x_k = Regressor(y_fb, nb(y_fb), u_pred)
+        z_mid = midpoint(x_star_k, x_k)
 
-        alpha, g_new = self._per_agent(
-            state, fn, g_hat_work, tuple(x_star_prev), tuple(x_prev), tuple(d), state.b_prev,
-            target_err, mask,
+        # Model pass 2: the Jacobian rows at α̂ (37), (41) and F̌ at the midpoint (44).
+        def rows_work(f: Any, xs: Any, xp: Any, dd: Any, b: Any, te: Any, al: Any, mk: Any,
+                      zm: Any) -> Any:  # fmt: skip
+            return rows_at_alpha(
+                f, Regressor(*xs), Regressor(*xp), Regressor(*dd), b, te, al, mk,
+                extra=Regressor(*zm),
+            )  # fmt: skip
+
+        g_new, _, jac_mid = self._per_agent(
+            state, fn, rows_work, tuple(x_star_prev), tuple(x_prev), tuple(d), state.b_prev,
+            target_err, alpha, mask, tuple(z_mid),
         )  # fmt: skip
         have_g = k >= 1
         g_prev = jnp.where(have_g, g_new, state.g_prev)
@@ -469,32 +522,12 @@ class IDDOTTC(Controller):
                 iterations=self.power_iterations,
             )  # fmt: skip
 
-        # (42): Ǧ(k); (43), (44): Û(k) and F̌; (47): B(k).
+        # (42): Ǧ(k); (47): B(k) from F̌ at the midpoint.
         g_check, pv = contraction_target(
             g_prev, g_prev2, state.e_prev, self.beta, support, smask, norm=self.norm,
             v0=state.power_vector, iterations=self.power_iterations,
         )  # fmt: skip
-        u_star_k = state.u_star[k]
-        if self.compensation == "residual" or self.adaptation is not None:
-            # (32) again, online: against y*(k+1) − r̄ and/or with the adapted model
-            u_star_k = compensated_reference_input(
-                fn, y_star, ref[k + 1], r_used, u_star_k, lo, hi, index, mask,
-                iterations=max(5, self.iterations // 2),
-            )  # fmt: skip
-        u_pred = predicted_input(
-            u_star_k, state.b_prev, state.e_prev, state.b_prev2, state.e_prev2,
-            support, smask, lo, hi,
-        )  # fmt: skip
-        x_star_k = Regressor(y_star, nb(y_star), u_star_k)
-        x_k = Regressor(y_fb, nb(y_fb), u_pred)
-
-        def gain_work(f: Any, xs: Any, xk: Any, gc: Any, mk: Any) -> Any:
-            jac = midpoint_jacobians(f, Regressor(*xs), Regressor(*xk), mk)
-            return gain(jac, gc, rcond=self.rcond)
-
-        b_new, cond, ill = self._per_agent(
-            state, fn, gain_work, tuple(x_star_k), tuple(x_k), g_check, mask
-        )
+        b_new, cond, ill = gain(jac_mid, g_check, rcond=self.rcond)
 
         # III-D: freeze B_i while the last measured ‖e_i‖ < ε_i (k − 1 ≥ 2).
         e_norm_prev = jnp.linalg.norm(state.e_prev, axis=1)

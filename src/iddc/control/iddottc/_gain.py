@@ -8,7 +8,7 @@ import jax.numpy as jnp
 from ..._local import JacobianBlocks, LocalFn, block_matvec, jacobian_blocks, state_blocks
 from ._mean_value import Regressor
 
-__all__ = ["gain", "initial_gain", "midpoint_jacobians", "predicted_input"]
+__all__ = ["gain", "initial_gain", "midpoint", "midpoint_jacobians", "predicted_input"]
 
 
 def initial_gain(
@@ -50,11 +50,16 @@ def predicted_input(
     return jnp.clip(u, lo, hi)
 
 
+def midpoint(x_star: Regressor, x: Regressor) -> Regressor:
+    """The point of (44): ``ž_i = x̂_i* + ½ (x_i − x̂_i*)``."""
+    return x_star.lerp(x, jnp.full(x.y.shape[:1], 0.5, x.y.dtype))
+
+
 def midpoint_jacobians(
     fn: LocalFn, x_star: Regressor, x: Regressor, mask: jax.Array
 ) -> JacobianBlocks:
     """Eq. (44): Jacobians ``F̌`` of f̂ at ``ž_i = x̂_i* + ½ (x_i − x̂_i*)``."""
-    z = x_star.lerp(x, jnp.full(x.y.shape[:1], 0.5, x.y.dtype))
+    z = midpoint(x_star, x)
     return jacobian_blocks(fn, z.y, z.phi, z.u, mask)
 
 

@@ -4,28 +4,44 @@ For agent i and output row j the Jacobian row of ``f̂_ij`` is taken at
 ``ẑ_ij = x̂_i* + α_ij (x_i − x̂_i*)`` with ``x̂_i* = [y_i*; φ_i*; û_i*]`` and
 ``x_i`` the actual regressor. Row (i, j) of the residual
 ``Y(k+1) − Y*(k+1) − Ĝ(k, α) E(k)`` depends on α_ij alone, so (49) splits into
-N·n independent bounded scalar problems, solved in parallel
-(:func:`~iddc.control._solvers.bounded_root_or_min`: the minimum is a root of the
-smooth signed residual wherever it changes sign on (0, 1)).
+N·n independent bounded scalar problems, solved in parallel.
+
+How (ALGORITHM.md §4.3 leaves the search open). The directional derivatives
+``h_ij(α) = ∇f̂_ij(x̂_i* + α (x_i − x̂_i*)) · d_i`` of *all* rows at one α are one JVP,
+so they are evaluated at ``alpha_grid`` Chebyshev nodes on (0, 1) in one batched
+model pass; the residual ``r_ij(α) = t_ij − h_ij(α)`` is then solved on its
+polynomial interpolant (:func:`~iddc.control._solvers.interpolated_root_or_min`:
+the root where r changes sign between two nodes, else the minimum of |r| near the
+best node), which needs no further model passes. The network is analytic, so the
+interpolant converges geometrically in the number of nodes; the Jacobian rows are
+then taken at α̂ exactly and the residual reported is the exact one,
+``|t_ij − ∇f̂_ij(ẑ_ij) · d_i|``. An earlier version refined α with 8 Illinois or
+golden steps, each a model pass per output row: the same answer (to the
+interpolation error, tested against a converged per-agent SciPy reference) for
+about a fifth of the model evaluations.
 """
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 from ..._local import JacobianBlocks, LocalFn, block_matvec, jacobian_blocks, state_blocks
-from .._solvers import bounded_root_or_min
+from .._solvers import chebyshev_nodes, interpolated_root_or_min
 
 __all__ = [
     "Regressor",
+    "directional",
     "estimate_g_hat",
     "estimate_g_hat_rows",
     "g_from_jacobians",
     "g_hat_tangent",
     "jacobian_rows_at",
+    "residuals_at_nodes",
+    "rows_at_alpha",
+    "search_alpha",
 ]
 
 
@@ -45,31 +61,44 @@ class Regressor(NamedTuple):
         )
 
 
-def _rows_directional(
-    fn: LocalFn, x_star: Regressor, x: Regressor, alpha: jax.Array, d: Regressor
-) -> jax.Array:
-    """``∇f̂_ij(ẑ_ij(α_ij)) · d_i`` for every (i, j), shape (N, n): one JVP per row j."""
-    n = alpha.shape[1]
-    out = []
-    for j in range(n):
-        z = x_star.lerp(x, alpha[:, j])
-        out.append(jax.jvp(fn, tuple(z), tuple(d))[1][:, j])
-    return jnp.stack(out, axis=1)
-
-
 def jacobian_rows_at(
-    fn: LocalFn, x_star: Regressor, x: Regressor, alpha: jax.Array, mask: jax.Array
-) -> JacobianBlocks:
-    """Jacobian blocks whose row j of agent i is taken at ``ẑ_ij`` (37)."""
+    fn: LocalFn,
+    x_star: Regressor,
+    x: Regressor,
+    alpha: jax.Array,
+    mask: jax.Array,
+    *,
+    extra: Regressor | None = None,
+) -> Any:
+    """Jacobian blocks whose row j of agent i is taken at ``ẑ_ij`` (37).
+
+    The n points ``ẑ_·j`` (and ``extra``, one more point per agent, if given) go
+    through the model in one batched forward-mode pass. Returns the blocks, or
+    ``(blocks, blocks at extra)`` when ``extra`` is given.
+    """
     n = alpha.shape[1]
-    fy, fphi, fu = [], [], []
-    for j in range(n):
-        z = x_star.lerp(x, alpha[:, j])
-        jac = jacobian_blocks(fn, z.y, z.phi, z.u, mask)
-        fy.append(jac.fy[:, j])
-        fphi.append(jac.fphi[:, :, j])
-        fu.append(jac.fu[:, j])
-    return JacobianBlocks(jnp.stack(fy, 1), jnp.stack(fphi, 2), jnp.stack(fu, 1))
+    pts = [x_star.lerp(x, alpha[:, j]) for j in range(n)]
+    if extra is not None:
+        pts.append(extra)
+    stacked = [jnp.stack(parts) for parts in zip(*pts, strict=True)]
+    jac = jax.vmap(lambda y, phi, u: jacobian_blocks(fn, y, phi, u, mask))(*stacked)
+    rows = JacobianBlocks(
+        jnp.stack([jac.fy[j][:, j] for j in range(n)], axis=1),
+        jnp.stack([jac.fphi[j][:, :, j] for j in range(n)], axis=2),
+        jnp.stack([jac.fu[j][:, j] for j in range(n)], axis=1),
+    )
+    if extra is None:
+        return rows
+    return rows, JacobianBlocks(jac.fy[n], jac.fphi[n], jac.fu[n])
+
+
+def directional(jac: JacobianBlocks, d: Regressor) -> jax.Array:
+    """``J_i · d_i`` for every agent, (N, n), from Jacobian blocks and a tangent."""
+    return (
+        jnp.einsum("inp,ip->in", jac.fy, d.y)
+        + jnp.einsum("isnp,isp->in", jac.fphi, d.phi)
+        + jnp.einsum("inm,im->in", jac.fu, d.u)
+    )
 
 
 def g_from_jacobians(jac: JacobianBlocks, gain: jax.Array) -> jax.Array:
@@ -94,6 +123,48 @@ def g_hat_tangent(
     return Regressor(error, e_phi, block_matvec(gain, support, smask, error))
 
 
+def residuals_at_nodes(
+    fn: LocalFn, x_star: Regressor, x: Regressor, d: Regressor, nodes: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """One batched model pass: ``h(α_g) = ∇f̂(x̂* + α_g (x − x̂*)) · d`` for every row at
+    every node α_g, and ``f̂(x)`` itself (the prediction (34), as one more point).
+
+    Returns ``(h (G, N, n), f̂(x) (N, n))``.
+    """
+    n_agents = x.y.shape[0]
+    pts = [x_star.lerp(x, jnp.full((n_agents,), a, x.y.dtype)) for a in nodes] + [x]
+    stacked = tuple(jnp.stack(parts) for parts in zip(*pts, strict=True))
+    value, tangent = jax.vmap(lambda z: jax.jvp(fn, tuple(z), tuple(d)))(stacked)
+    return tangent[:-1], value[-1]
+
+
+def rows_at_alpha(
+    fn: LocalFn,
+    x_star: Regressor,
+    x: Regressor,
+    d: Regressor,
+    gain: jax.Array,
+    target_error: jax.Array,
+    alpha: jax.Array,
+    mask: jax.Array,
+    *,
+    extra: Regressor | None = None,
+) -> tuple[jax.Array, ...]:
+    """(37), (41) at a given α̂: ``(g_hat, residual)`` with the exact residual
+    ``|t − ∇f̂_ij(ẑ_ij) · d_i|``, and the Jacobian blocks at ``extra`` as a third
+    element when that point is given (same model pass)."""
+    out = jacobian_rows_at(fn, x_star, x, alpha, mask, extra=extra)
+    rows, at_extra = (out, None) if extra is None else out
+    residual = jnp.abs(target_error - directional(rows, d))
+    g_hat = g_from_jacobians(rows, gain)
+    return (g_hat, residual) if extra is None else (g_hat, residual, at_extra)
+
+
+def search_alpha(values: jax.Array, nodes: jax.Array, refine: int) -> jax.Array:
+    """(49) from the residuals ``t − h`` at the nodes, (G, N, n) -> α̂ (N, n)."""
+    return interpolated_root_or_min(values, nodes, iterations=refine)[0]
+
+
 def estimate_g_hat_rows(
     fn: LocalFn,
     x_star: Regressor,
@@ -103,25 +174,18 @@ def estimate_g_hat_rows(
     target_error: jax.Array,
     mask: jax.Array,
     *,
-    grid: int = 12,
-    refine: int = 8,
+    grid: int = 16,
+    refine: int = 4,
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """The agent-local part of :func:`estimate_g_hat` (row-separable: any subset of
-    agents can be evaluated on its own)."""
-
-    def signed(alpha: jax.Array) -> jax.Array:
-        return target_error - _rows_directional(fn, x_star, x, alpha, d)
-
-    def shared(a: jax.Array) -> jax.Array:  # every row at the same α: one JVP
-        z = x_star.lerp(x, jnp.full(target_error.shape[:1], a, target_error.dtype))
-        return target_error - jax.jvp(fn, tuple(z), tuple(d))[1]
-
-    alpha, residual = bounded_root_or_min(
-        signed, target_error.shape, target_error.dtype, grid=grid, iterations=refine,
-        shared=shared,
-    )  # fmt: skip
-    jac = jacobian_rows_at(fn, x_star, x, alpha, mask)
-    return alpha, g_from_jacobians(jac, gain), residual
+    agents can be evaluated on its own): two model passes,
+    :func:`residuals_at_nodes` and :func:`rows_at_alpha`, with the search between.
+    Returns ``(alpha, g_hat, residual)``."""
+    nodes = chebyshev_nodes(grid, target_error.dtype)
+    h, _ = residuals_at_nodes(fn, x_star, x, d, nodes)
+    alpha = search_alpha(target_error[None] - h, nodes, refine)
+    g_hat, residual = rows_at_alpha(fn, x_star, x, d, gain, target_error, alpha, mask)
+    return alpha, g_hat, residual
 
 
 def estimate_g_hat(
@@ -136,8 +200,8 @@ def estimate_g_hat(
     index: jax.Array,
     mask: jax.Array,
     *,
-    grid: int = 12,
-    refine: int = 8,
+    grid: int = 16,
+    refine: int = 4,
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Eqs. (39), (40), (49) then (41), (50): α̂(k) and Ĝ(k).
 
