@@ -210,6 +210,8 @@ def profile(n_agents: int, dtype_name: str, repeats: int) -> dict[str, Any]:
         obs)  # fmt: skip
     for label, kw in (
         ("norm='local'", {"norm": "local"}),
+        ("chunk_size=16", {"chunk_size": 16}),
+        ("chunk_size=256", {"chunk_size": 256}),
         ("chunk_size=None", {"chunk_size": None}),
     ):
         try:

@@ -345,9 +345,9 @@ def test_chunk_size_does_not_change_results(norm):
     # Equal to rounding, amplified by 8 closed-loop steps of an untrained model: a chunk
     # changes XLA's product shapes, hence the order of sums (the bar is 1e-5).
     for other in runs[1:]:
-        np.testing.assert_allclose(other.U, runs[0].U, rtol=0, atol=1e-7)
-        np.testing.assert_allclose(
-            other.diagnostics["gain"], runs[0].diagnostics["gain"], rtol=0, atol=1e-7
+        np.testing.assert_allclose(other.U, runs[0].U, rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(  # gains reach ~150 here (untrained model)
+            other.diagnostics["gain"], runs[0].diagnostics["gain"], rtol=1e-6, atol=1e-6
         )
 
 

@@ -240,7 +240,7 @@ def _barycentric_matrix(nodes: jax.Array, x: jax.Array) -> jax.Array:
 
 
 def interpolated_root_or_min(
-    values: jax.Array, nodes: jax.Array, *, iterations: int = 4, subdivisions: int = 16
+    values: jax.Array, nodes: jax.Array, *, iterations: int = 6, subdivisions: int = 16
 ) -> tuple[jax.Array, jax.Array]:
     """Minimise ``|r_p(α)|`` between the first and last node for many independent
     smooth signed residuals, from their values at Chebyshev nodes only.
@@ -254,13 +254,15 @@ def interpolated_root_or_min(
        the two cells around the node of least |r|;
     2. the interpolant on a fine grid (each cell cut into ``subdivisions``; one
        matrix product for all problems) narrows that to one fine cell;
-    3. ``iterations`` safeguarded Newton steps on the interpolant: on p (bisection
-       when a step leaves the bracket) for a root, on p' (from a parabola through
-       three fine points) for a minimum of |p| without a root.
+    3. ``iterations`` derivative-free steps on the interpolant, one evaluation per
+       problem each: Illinois (modified regula falsi) in the fine bracket for a
+       root, successive parabolic interpolation on the three fine points around
+       the best one for a minimum of |p| without a root. On a fine cell the
+       interpolant is nearly linear (nearly quadratic), so a few steps reach
+       rounding.
 
     The best node and the best fine point stay candidates. For a function analytic
-    near the interval the interpolant converges geometrically in G, Newton
-    quadratically. Returns ``(alpha, |p(alpha)|)``, both of shape ``shape``.
+    near the interval the interpolant converges geometrically in G. Returns ``(alpha, |p(alpha)|)``, both of shape ``shape``.
     """
     count = nodes.shape[0]
     shape = values.shape[1:]
@@ -301,50 +303,47 @@ def interpolated_root_or_min(
     def p(x: jax.Array) -> jax.Array:
         return barycentric(flat, nodes, x)
 
-    def dp(x: jax.Array) -> tuple[jax.Array, jax.Array]:  # p, p'
-        return jax.jvp(p, (x,), (jnp.ones_like(x),))
+    def vertex(x0: jax.Array, x1: jax.Array, x2: jax.Array, f0: jax.Array, f1: jax.Array,
+               f2: jax.Array) -> jax.Array:  # fmt: skip
+        """Abscissa of the parabola's vertex through three points (x1 if degenerate)."""
+        num = (x1 - x0) ** 2 * (f1 - f2) - (x1 - x2) ** 2 * (f1 - f0)
+        den = (x1 - x0) * (f1 - f2) - (x1 - x2) * (f1 - f0)
+        v = jnp.where(den != 0, x1 - 0.5 * num / jnp.where(den != 0, den, 1.0), x1)
+        return jnp.clip(v, jnp.minimum(x0, x2), jnp.maximum(x0, x2))
 
-    def d2p(x: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:  # p, p', p''
-        (f, d1), (_, d2) = jax.jvp(dp, (x,), (jnp.ones_like(x),))
-        return f, d1, d2
-
-    # starting points: regula falsi in the fine bracket; the vertex of the parabola
-    # through the three fine points around the best one
-    denom = frb - fra
-    x_root = jnp.where(denom != 0, rb - frb * (rb - ra) / jnp.where(denom != 0, denom, 1.0), rb)
-    f0, f1, f2 = vf[lo_i, cols], vf[fbest, cols], vf[hi_i, cols]
-    x0, x1, x2 = ma, fine[fbest], mb
-    num = (x1 - x0) ** 2 * (f1 - f2) - (x1 - x2) ** 2 * (f1 - f0)
-    den = (x1 - x0) * (f1 - f2) - (x1 - x2) * (f1 - f0)
-    x_min = jnp.where(den != 0, x1 - 0.5 * num / jnp.where(den != 0, den, 1.0), x1)
-    x_min = jnp.clip(x_min, ma, mb)
-    ratio = lambda u, v: jnp.where(v != 0, u / jnp.where(v != 0, v, 1.0), 0.0)  # noqa: E731
+    # minimum: the fine point of least |p| and its neighbours, p signed so that the
+    # minimum of |p| is a minimum of sp (p keeps its sign there)
+    sgn = jnp.where(vf[fbest, cols] < 0, -1.0, 1.0).astype(dtype)
+    m0, m1, m2 = ma, fine[fbest], mb
+    h0, h1, h2 = sgn * vf[lo_i, cols], sgn * vf[fbest, cols], sgn * vf[hi_i, cols]
 
     def body(_: int, carry: tuple) -> tuple:
-        xr, a, b, fa, xm, best_x, best_f = carry
-        # root: Newton on p, bisection when the step leaves the bracket [a, b]
-        fx, dfx = dp(xr)
-        left = fx * fa < 0  # the root is in [a, xr]
-        a2, b2 = jnp.where(left, a, xr), jnp.where(left, xr, b)
-        fa2 = jnp.where(left, fa, fx)
-        xn = xr - ratio(fx, dfx)
-        xr2 = jnp.where((xn >= jnp.minimum(a2, b2)) & (xn <= jnp.maximum(a2, b2)) & (dfx != 0),
-                        xn, 0.5 * (a2 + b2))  # fmt: skip
-        # minimum of |p| without a root: Newton on p'
-        fm, d1, d2 = d2p(xm)
-        xm2 = jnp.clip(xm - ratio(d1, d2), ma, mb)
-        # the best point evaluated so far (Newton may overshoot once converged)
-        fnow = jnp.abs(jnp.where(bracketed, fx, fm))
-        xnow = jnp.where(bracketed, xr, xm)
-        better = fnow < best_f
-        return (xr2, a2, b2, fa2, xm2, jnp.where(better, xnow, best_x),
-                jnp.where(better, fnow, best_f))  # fmt: skip
+        a, b, fa, fb, m0, m1, m2, h0, h1, h2 = carry
+        # root: an Illinois step in the bracket [a, b], f(a) f(b) < 0
+        denom = fb - fa
+        x = jnp.where(denom != 0, b - fb * (b - a) / jnp.where(denom != 0, denom, 1.0), b)
+        x = jnp.clip(x, jnp.minimum(a, b), jnp.maximum(a, b))
+        # minimum: a step of successive parabolic interpolation on (m0, m1, m2)
+        v = vertex(m0, m1, m2, h0, h1, h2)
+        fx, fv = jax.vmap(p)(jnp.stack([x, v]))  # both problems kinds in one evaluation
+        swap = fx * fb < 0
+        a2, fa2 = jnp.where(swap, b, a), jnp.where(swap, fb, 0.5 * fa)
+        hv = sgn * fv
+        better, right = hv < h1, v > m1
+        # keep the best point in the middle, and the bracket of the minimum around it
+        n0 = jnp.where(better, jnp.where(right, m1, m0), jnp.where(right, m0, v))
+        n1 = jnp.where(better, v, m1)
+        n2 = jnp.where(better, jnp.where(right, m2, m1), jnp.where(right, v, m2))
+        k0 = jnp.where(better, jnp.where(right, h1, h0), jnp.where(right, h0, hv))
+        k1 = jnp.where(better, hv, h1)
+        k2 = jnp.where(better, jnp.where(right, h2, h1), jnp.where(right, hv, h2))
+        return a2, x, fa2, fx, n0, n1, n2, k0, k1, k2
 
-    x_start = jnp.where(bracketed, x_root, x_min)
-    carry = (x_root, ra, rb, fra, x_min, x_start, jnp.abs(p(x_start)))
-    xr, _, _, _, xm, best_x, best_f = jax.lax.fori_loop(0, iterations, body, carry)
-    x_last = jnp.where(bracketed, xr, xm)  # the last step's result is not evaluated yet
-    cand = jnp.stack([nodes[best], fine[fbest], best_x, x_last])
-    fcand = jnp.abs(jnp.stack([take(flat, best), vf[fbest, cols], best_f, p(x_last)]))
+    carry = (ra, rb, fra, frb, m0, m1, m2, h0, h1, h2)
+    _, xr, _, fxr, _, xm, _, _, hm, _ = jax.lax.fori_loop(0, iterations, body, carry)
+    x_final = jnp.where(bracketed, xr, xm)
+    f_final = jnp.where(bracketed, jnp.abs(fxr), jnp.abs(hm))
+    cand = jnp.stack([nodes[best], fine[fbest], x_final])
+    fcand = jnp.stack([jnp.abs(take(flat, best)), jnp.abs(vf[fbest, cols]), f_final])
     pick = jnp.argmin(fcand, axis=0)
     return take(cand, pick).reshape(shape), take(fcand, pick).reshape(shape)

@@ -128,10 +128,10 @@ class IDDOTTC(Controller):
     alpha_grid : int, default 16
         Chebyshev nodes of the α̂ search on (0, 1): one batched model pass evaluates
         every row's residual at all of them (see :mod:`._mean_value`).
-    alpha_refine : int, default 4
-        Safeguarded Newton steps on the nodes' polynomial interpolant (on the
-        residual where it changes sign, on its derivative elsewhere), after a fine
-        grid on the interpolant: arithmetic only, no model passes.
+    alpha_refine : int, default 6
+        Refinement steps on the nodes' polynomial interpolant after a fine grid on
+        it (Illinois where the residual changes sign, successive parabolic
+        interpolation elsewhere): arithmetic only, no model passes.
     iterations : int
         Levenberg–Marquardt iterations of the reference-input solve (32).
     rcond : float
@@ -209,7 +209,7 @@ class IDDOTTC(Controller):
         feedback: str = "predicted",
         norm: str = "global",
         alpha_grid: int = 16,
-        alpha_refine: int = 4,
+        alpha_refine: int = 6,
         iterations: int = 20,
         rcond: float = 1e-6,
         power_iterations: int = 60,

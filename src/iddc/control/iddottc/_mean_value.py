@@ -175,7 +175,7 @@ def estimate_g_hat_rows(
     mask: jax.Array,
     *,
     grid: int = 16,
-    refine: int = 4,
+    refine: int = 6,
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """The agent-local part of :func:`estimate_g_hat` (row-separable: any subset of
     agents can be evaluated on its own): two model passes,
@@ -201,7 +201,7 @@ def estimate_g_hat(
     mask: jax.Array,
     *,
     grid: int = 16,
-    refine: int = 4,
+    refine: int = 6,
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Eqs. (39), (40), (49) then (41), (50): α̂(k) and Ĝ(k).
 
