@@ -37,3 +37,15 @@ if os.environ.get("HYPOTHESIS_MAX_EXAMPLES"):  # e.g. a long profile cut to fit 
     )  # fmt: skip
     _profile = f"{_profile}-sized"
 settings.load_profile(_profile)
+
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _free_compiled_programs():
+    """Drop JAX's compiled programs after every test module. The whole suite compiles
+    thousands of programs in one process; kept alive, their code mappings exhaust
+    ``vm.max_map_count`` and XLA's compiler segfaults (seen at 86 % of the suite)."""
+    yield
+    jax.clear_caches()

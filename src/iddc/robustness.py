@@ -106,6 +106,8 @@ def robustness(
 ) -> dict[str, Any]:
     """Run the experiments; returns ``{"cells": [...], "tables": {condition: {plant:
     {controller: mean steady RMSE}}}, "config": {...}}`` (JSON-ready)."""
+    import jax
+
     from . import benchmarks
     from .data import excite
     from .model import fit
@@ -137,6 +139,9 @@ def robustness(
                     cells.append({"plant": name, "condition": cond, "seed": seed,
                                   "controller": label, "status": m["status"],
                                   "steady_rmse": m["overall"]["steady_rmse"]})  # fmt: skip
+                # Every cell compiles new programs; without this a long run exhausts
+                # the process's memory maps (vm.max_map_count) after ~30 cells.
+                jax.clear_caches()
                 log(f"{name:14s} {cond:9s} seed {seed}: " + ", ".join(
                     f"{c['controller']} {c['steady_rmse']:.3g}" for c in cells[-8:]))  # fmt: skip
     return {"cells": cells, "tables": _tables(cells), "config": {

@@ -318,9 +318,12 @@ class IDDOTTC(Controller):
 
         The filter was chosen on ``ring4_siso``, ``coupled_mimo`` and
         ``mfac_net_siso`` (seed 0, 300 steps): at 1 % and 5 % measurement noise it
-        cut the steady RMSE by 1.6–8× against the unfiltered residual (which feeds
+        cut the steady RMSE by 1.7–8× against the unfiltered residual (which feeds
         each sample's noise straight back), for a small loss without noise (steady
         RMSE 4e-4 → 1e-3 on ``ring4_siso``, where the oracle is at 1e-8).
+        Under measurement noise :meth:`paper` (predicted timing, no measurement in
+        the input) is often the more robust choice: see the README's robustness
+        headline (5 seeds, every suite plant).
         """
         kwargs: dict[str, Any] = {
             "feedback": "measured",
