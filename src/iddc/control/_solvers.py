@@ -262,7 +262,8 @@ def interpolated_root_or_min(
        rounding.
 
     The best node and the best fine point stay candidates. For a function analytic
-    near the interval the interpolant converges geometrically in G. Returns ``(alpha, |p(alpha)|)``, both of shape ``shape``.
+    near the interval the interpolant converges geometrically in G. Returns
+    ``(alpha, |p(alpha)|)``, both of shape ``shape``.
     """
     count = nodes.shape[0]
     shape = values.shape[1:]
