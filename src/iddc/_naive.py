@@ -230,9 +230,10 @@ class NaiveIDDOTTC:
         return alphas
 
     def _root_or_min(self, r: Any, grid_values: Any, j: int) -> float:
-        """The controller's rule (:func:`~iddc.control._solvers.root_or_min`) on the true
-        residual: on ``alpha_grid`` Chebyshev nodes over [eps, 1 − eps], the sign change
-        of r whose ends are nearest zero, solved exactly (Brent's root finder); without
+        """The controller's rule
+        (:func:`~iddc.control._solvers.interpolated_root_or_min`) on the true residual:
+        on ``alpha_grid`` Chebyshev nodes over [eps, 1 − eps], the sign change of r
+        whose ends are nearest zero, solved exactly (Brent's root finder); without
         one, the minimum of |r| between the best node's neighbours (bounded Brent).
         The best node stays a candidate. (The controller solves the same problem on
         the nodes' interpolant.)"""

@@ -13,10 +13,11 @@
     Theorem 2 monitor's true mean-value points).
 ``interpolated_root_or_min``
     The same for ``|r(α)|`` with r smooth and signed, from r's values at Chebyshev
-    nodes only: Illinois steps where r changes sign, golden-section steps elsewhere,
-    on the polynomial interpolant (:func:`barycentric`), so that the refinement
-    needs no further evaluations of r (the mean-value coefficients α̂ of (49): one
-    batched pass of the model instead of one per refinement step).
+    nodes only: Illinois steps where r changes sign, successive parabolic
+    interpolation elsewhere, on the polynomial interpolant (:func:`barycentric`), so
+    that the refinement needs no further evaluations of r (the mean-value
+    coefficients α̂ of (49): one batched pass of the model instead of one per
+    refinement step).
 """
 
 from __future__ import annotations

@@ -60,6 +60,12 @@ class Regressor(NamedTuple):
             self.u + t[:, None] * (other.u - self.u),
         )
 
+    @staticmethod
+    def stack(points: list[Regressor]) -> Regressor:
+        """Points (each with leading axis N) stacked along a new leading axis, for one
+        batched (vmapped) model pass over all of them."""
+        return Regressor(*(jnp.stack(parts) for parts in zip(*points, strict=True)))
+
 
 def jacobian_rows_at(
     fn: LocalFn,
@@ -80,8 +86,7 @@ def jacobian_rows_at(
     pts = [x_star.lerp(x, alpha[:, j]) for j in range(n)]
     if extra is not None:
         pts.append(extra)
-    stacked = [jnp.stack(parts) for parts in zip(*pts, strict=True)]
-    jac = jax.vmap(lambda y, phi, u: jacobian_blocks(fn, y, phi, u, mask))(*stacked)
+    jac = jax.vmap(lambda z: jacobian_blocks(fn, z.y, z.phi, z.u, mask))(Regressor.stack(pts))
     rows = JacobianBlocks(
         jnp.stack([jac.fy[j][:, j] for j in range(n)], axis=1),
         jnp.stack([jac.fphi[j][:, :, j] for j in range(n)], axis=2),
@@ -133,8 +138,7 @@ def residuals_at_nodes(
     """
     n_agents = x.y.shape[0]
     pts = [x_star.lerp(x, jnp.full((n_agents,), a, x.y.dtype)) for a in nodes] + [x]
-    stacked = tuple(jnp.stack(parts) for parts in zip(*pts, strict=True))
-    value, tangent = jax.vmap(lambda z: jax.jvp(fn, tuple(z), tuple(d)))(stacked)
+    value, tangent = jax.vmap(lambda z: jax.jvp(fn, tuple(z), tuple(d)))(Regressor.stack(pts))
     return tangent[:-1], value[-1]
 
 
@@ -149,15 +153,14 @@ def rows_at_alpha(
     mask: jax.Array,
     *,
     extra: Regressor | None = None,
-) -> tuple[jax.Array, ...]:
-    """(37), (41) at a given α̂: ``(g_hat, residual)`` with the exact residual
-    ``|t − ∇f̂_ij(ẑ_ij) · d_i|``, and the Jacobian blocks at ``extra`` as a third
-    element when that point is given (same model pass)."""
+) -> tuple[jax.Array, jax.Array, JacobianBlocks | None]:
+    """(37), (41) at a given α̂: ``(g_hat, residual, at_extra)`` with the exact
+    residual ``|t − ∇f̂_ij(ẑ_ij) · d_i|`` and the Jacobian blocks at ``extra``
+    (same model pass; None when no extra point is given)."""
     out = jacobian_rows_at(fn, x_star, x, alpha, mask, extra=extra)
     rows, at_extra = (out, None) if extra is None else out
     residual = jnp.abs(target_error - directional(rows, d))
-    g_hat = g_from_jacobians(rows, gain)
-    return (g_hat, residual) if extra is None else (g_hat, residual, at_extra)
+    return g_from_jacobians(rows, gain), residual, at_extra
 
 
 def search_alpha(values: jax.Array, nodes: jax.Array, refine: int) -> jax.Array:
@@ -184,7 +187,7 @@ def estimate_g_hat_rows(
     nodes = chebyshev_nodes(grid, target_error.dtype)
     h, _ = residuals_at_nodes(fn, x_star, x, d, nodes)
     alpha = search_alpha(target_error[None] - h, nodes, refine)
-    g_hat, residual = rows_at_alpha(fn, x_star, x, d, gain, target_error, alpha, mask)
+    g_hat, residual, _ = rows_at_alpha(fn, x_star, x, d, gain, target_error, alpha, mask)
     return alpha, g_hat, residual
 
 
