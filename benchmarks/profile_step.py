@@ -165,9 +165,27 @@ def profile(n_agents: int, dtype_name: str, repeats: int) -> dict[str, Any]:
     )  # fmt: skip
     z_mid = Regressor(*(0.5 * (a + b) for a, b in zip(x_star_prev, x_prev, strict=True)))
     rec(
-        "stages", "Jacobian rows at alpha + midpoint (one pass)",
+        "stages", "Jacobian rows at alpha + midpoint, reverse, plain",
         lambda mp, a: jacobian_rows_at(fn_of(mp), x_star_prev, x_prev, a, mask, extra=z_mid),
         mparams, alpha,
+    )  # fmt: skip
+    from iddc.model._agentwise import agent_form
+
+    def rows_fast(mp: Any, kt: Any, a: jax.Array) -> Any:
+        form = agent_form(eqx.combine(mp, mstatic), kt)
+        fr = lambda y, phi, u: form.fn_reverse((form.leaves, kt), y, phi, u)  # noqa: E731
+        return jacobian_rows_at(fr, x_star_prev, x_prev, a, mask, extra=z_mid)
+
+    rec(
+        "stages", "Jacobian rows at alpha + midpoint, reverse, W^T",
+        rows_fast, mparams, ctrl._kernels_t, alpha,
+    )  # fmt: skip
+    rec(
+        "stages", "Jacobian rows + midpoint, forward mode (before)",
+        lambda mp: jax.vmap(lambda z: jacobian_blocks(fn_of(mp), z.y, z.phi, z.u, mask))(
+            Regressor.stack([x_star_prev.lerp(x_prev, alpha[:, 0]),
+                             x_star_prev.lerp(x_prev, alpha[:, 1]), z_mid])),
+        mparams,
     )  # fmt: skip
     rec(
         "stages", "estimate_g_hat (alpha search + rows + G-hat)",
@@ -179,15 +197,15 @@ def profile(n_agents: int, dtype_name: str, repeats: int) -> dict[str, Any]:
     rec(
         "stages", f"one matrix norm ({ctrl.norm}), x4 per step",
         lambda gg, v: matrix_norm(gg, support, smask, ctrl.norm, v0=v,
-                                  iterations=ctrl.power_iterations)[0],
-        gh, state.power_vector,
+                                  iterations=ctrl.norm_iterations)[0],
+        gh, state.norm_vector,
     )  # fmt: skip
     rec(
         "stages", "contraction target (42)",
         lambda g1, g2, e1, v: contraction_target(g1, g2, e1, ctrl.beta, support, smask,
                                                  norm=ctrl.norm, v0=v,
-                                                 iterations=ctrl.power_iterations)[0],
-        state.g_prev, state.g_prev2, state.e_prev, state.power_vector,
+                                                 iterations=ctrl.norm_iterations)[0],
+        state.g_prev, state.g_prev2, state.e_prev, state.norm_vector,
     )  # fmt: skip
     x_star_k = Regressor(y_star, nb(y_star), state.u_star[k])
 
@@ -210,7 +228,7 @@ def profile(n_agents: int, dtype_name: str, repeats: int) -> dict[str, Any]:
         obs)  # fmt: skip
     for label, kw in (
         ("norm='local'", {"norm": "local"}),
-        ("chunk_size=16", {"chunk_size": 16}),
+        ("chunk_size=64", {"chunk_size": 64}),
         ("chunk_size=256", {"chunk_size": 256}),
         ("chunk_size=None", {"chunk_size": None}),
     ):

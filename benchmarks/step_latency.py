@@ -112,7 +112,10 @@ def worker(n_requested: int, args: argparse.Namespace) -> dict[str, Any]:
     data = iddc.excite(plant, EXCITATION_STEPS, seed=0)
     model = iddc.fit(data, hidden=(64, 64), epochs=1, quiet=True, dtype=dtype)
     rec["setup_s"] = time.perf_counter() - t
-    ctrl = iddc.IDDOTTC(model, c=-0.3, record_matrices=False, dtype=dtype)
+    chunk = None if args.chunk_size in ("none", "None") else int(args.chunk_size)
+    kw = {} if args.chunk_size == "default" else {"chunk_size": chunk}
+    ctrl = iddc.IDDOTTC(model, c=-0.3, record_matrices=False, dtype=dtype, **kw)
+    rec["chunk_size"] = ctrl.chunk_size
     rec["degree"] = int(plant.graph.max_degree)
     ref = benchmarks.default_reference("scalable_ring", WARMUP_STEPS + 4, n_agents=n_agents)
     state = ctrl.init(jnp.asarray(ref, dtype), jnp.asarray(plant.y0, dtype))
@@ -236,6 +239,10 @@ def main(argv: list[str] | None = None) -> int:
         "--budget", type=float, default=240.0,
         help="seconds of timed batched steps per N (above it: fewer repeats, at least 10)",
     )  # fmt: skip
+    p.add_argument(
+        "--chunk-size", default="default",
+        help="the controller's chunk_size: an integer, 'none', or 'default' (its default)",
+    )  # fmt: skip
     p.add_argument("--json", type=Path, default=None, help="write the records here")
     p.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -251,6 +258,7 @@ def main(argv: list[str] | None = None) -> int:
             sys.executable, __file__, "--worker", str(n), "--repeats", str(args.repeats),
             "--dtype", args.dtype, "--naive-max", str(args.naive_max),
             "--naive-repeats", str(args.naive_repeats), "--budget", str(args.budget),
+            "--chunk-size", str(args.chunk_size),
         ]  # fmt: skip
         t = time.perf_counter()
         proc = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)

@@ -331,8 +331,9 @@ def test_chunk_size_does_not_change_results(norm):
     from iddc import benchmarks
     from iddc.model import Model
 
-    plant = benchmarks.make("scalable_ring", n_agents=12)
-    ref = benchmarks.default_reference("scalable_ring", 8, n_agents=12)
+    # N = 13: chunk_size 5 gives 3 balanced chunks of 5 (2 padding agents), 13 one chunk
+    plant = benchmarks.make("scalable_ring", n_agents=13)
+    ref = benchmarks.default_reference("scalable_ring", 8, n_agents=13)
     with jax.enable_x64(True):
         model = Model.untrained(
             plant.graph, 2, 2, u_bounds=(plant.u_lower, plant.u_upper), hidden=(8,), seed=0,
@@ -340,7 +341,7 @@ def test_chunk_size_does_not_change_results(norm):
         )  # fmt: skip
         runs = [
             simulate(plant, IDDOTTC(model, chunk_size=c, norm=norm, dtype=jnp.float64), ref, 8)
-            for c in (None, 5, 12, 64)
+            for c in (None, 5, 13, 64)
         ]
     # Equal to rounding, amplified by 8 closed-loop steps of an untrained model: a chunk
     # changes XLA's product shapes, hence the order of sums (the issue's bar is 1e-5).
@@ -413,3 +414,129 @@ def test_interpolated_root_or_min_converges_with_nodes():
         errors.append(np.max(true - brute))
     # geometric convergence in the number of nodes (|a| <= 3: analytic, moderate frequency)
     assert errors[0] < 1e-2 and errors[1] < 1e-5 and errors[2] < 1e-8, errors
+
+
+def test_lanczos_spectral_norm_matches_dense_svd():
+    """Above DENSE_NORM_LIMIT rows the norm of (42) is iterative: 20 Lanczos steps
+    give the dense SVD's value cold (to 1e-5), warm-started after a perturbation (to
+    1e-10), never above it, and 0 for the zero matrix."""
+    from iddc._local import DENSE_NORM_LIMIT, spectral_norm
+
+    g = Graph.circulant(300, [1, 2, 5])
+    sup, sm = jnp.asarray(g.support_index), jnp.asarray(g.support_mask)
+    rng = np.random.default_rng(0)
+    blocks = jnp.asarray(rng.normal(size=(300, sup.shape[1], 2, 2)))
+    assert 300 * 2 > DENSE_NORM_LIMIT
+    norm = jax.jit(lambda b, v: spectral_norm(b, sup, sm, iterations=20, v0=v))
+    exact = np.linalg.norm(np.asarray(block_to_dense(blocks, sup, sm)), 2)
+    est, v = norm(blocks, jnp.ones((300, 2)))
+    assert exact * (1 - 1e-5) <= float(est) <= exact * (1 + 1e-12)
+    moved = blocks + 0.01 * jnp.asarray(rng.normal(size=blocks.shape))
+    exact2 = np.linalg.norm(np.asarray(block_to_dense(moved, sup, sm)), 2)
+    est2, _ = norm(moved, v)
+    np.testing.assert_allclose(float(est2), exact2, rtol=1e-10)
+    zero, _ = norm(jnp.zeros_like(blocks), jnp.ones((300, 2)))
+    assert float(zero) == 0.0
+
+
+@pytest.mark.parametrize("with_extra", [False, True])
+def test_reverse_mode_jacobian_rows_equal_forward_mode(with_extra):
+    """(37): the reverse-mode rows (one pull-back per row, through the learned model's
+    transposed kernels) equal row j of the forward-mode Jacobian at ẑ_ij."""
+    import iddc
+    from iddc import benchmarks
+    from iddc.control.iddottc import jacobian_rows_at
+    from iddc.model._agentwise import agent_form
+
+    plant = benchmarks.make("scalable_ring", n_agents=6)
+    data = iddc.excite(plant, 200, seed=0)
+    model = iddc.fit(data, hidden=(16, 16), epochs=2, quiet=True, dtype=jnp.float64)
+    form = agent_form(model)
+    idx, mask = jnp.asarray(plant.graph.neighbour_index), jnp.asarray(plant.graph.neighbour_mask)
+    rng = np.random.default_rng(3)
+
+    def point():
+        y = jnp.asarray(rng.normal(size=(6, 2)))
+        return Regressor(y, gather_neighbours(idx, mask, y), jnp.asarray(rng.normal(size=(6, 2))))
+
+    x_star, x, extra = point(), point(), point()
+    alpha = jnp.asarray(rng.uniform(size=(6, 2)))
+    fast = lambda y, phi, u: form.fn_reverse((form.leaves, form.kernels_t), y, phi, u)  # noqa: E731
+    out = jacobian_rows_at(fast, x_star, x, alpha, mask, extra=extra if with_extra else None)
+    rows, at_extra = out if with_extra else (out, None)
+    for j in range(2):
+        z = x_star.lerp(x, alpha[:, j])
+        ref = jacobian_blocks(model.local, z.y, z.phi, z.u, mask)
+        np.testing.assert_allclose(rows.fy[:, j], ref.fy[:, j], atol=1e-12)
+        np.testing.assert_allclose(rows.fphi[:, :, j], ref.fphi[:, :, j], atol=1e-12)
+        np.testing.assert_allclose(rows.fu[:, j], ref.fu[:, j], atol=1e-12)
+    if with_extra:
+        ref = jacobian_blocks(model.local, extra.y, extra.phi, extra.u, mask)
+        for a, b in zip(at_extra, ref, strict=True):
+            np.testing.assert_allclose(a, b, atol=1e-12)
+
+
+def test_transposed_kernel_pullback_gives_the_parameter_gradient_too():
+    """The custom pull-back of the reverse-mode form is the true VJP in every argument:
+    its parameter gradient equals plain autodiff's (so nothing trained through it is
+    silently wrong)."""
+    import iddc
+    from iddc import benchmarks
+    from iddc.model._agentwise import agent_form
+
+    plant = benchmarks.make("scalable_ring", n_agents=5)
+    model = iddc.fit(iddc.excite(plant, 100, seed=1), hidden=(8,), epochs=1, quiet=True,
+                     dtype=jnp.float64)  # fmt: skip
+    form = agent_form(model)
+    rng = np.random.default_rng(0)
+    d_max = plant.graph.max_degree
+    y, phi, u = (jnp.asarray(rng.normal(size=s)) for s in ((5, 2), (5, d_max, 2), (5, 2)))
+
+    def loss(params, reverse):
+        leaves = (params, *form.leaves[1:])
+        out = form.fn_reverse((leaves, form.kernels_t), y, phi, u) if reverse else form.fn(
+            leaves, y, phi, u)  # fmt: skip
+        return jnp.sum(jnp.sin(out))
+
+    g_fast = jax.grad(loss)(model.params, True)
+    g_plain = jax.grad(loss)(model.params, False)
+    for a, b in zip(jax.tree_util.tree_leaves(g_fast), jax.tree_util.tree_leaves(g_plain),
+                    strict=True):  # fmt: skip
+        np.testing.assert_allclose(a, b, atol=1e-12)
+
+
+@pytest.mark.parametrize(("n", "m"), [(2, 1), (2, 2), (3, 2), (2, 3), (4, 3), (6, 6)])
+def test_jacobi_svd_matches_lapack(n, m):
+    """(47)'s SVD: singular values equal LAPACK's (relative 1e-12, also the small ones
+    of an ill-conditioned matrix), A V = W with V orthogonal, zero and rank-deficient
+    matrices included; the gain equals the LAPACK-based solve."""
+    from iddc.control.iddottc._gain import JACOBI_MAX_M, jacobi_svd
+
+    rng = np.random.default_rng(n * 10 + m)
+    a = rng.normal(size=(50, n, m))
+    a[0] = 0.0
+    a[1, :, -1] = a[1, :, 0]  # rank-deficient
+    a[2] = a[2] * np.logspace(0, -6, m)[None]  # singular values spread over 1e6
+    w, s, v = jacobi_svd(jnp.asarray(a))
+    ref = np.linalg.svd(a, compute_uv=False)  # (50, min(n, m)), descending
+    got = np.sort(np.asarray(s), axis=1)[:, ::-1][:, : min(n, m)]
+    np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(np.einsum("inj,imj->inm", w, v), a, atol=1e-13)
+    eye = np.broadcast_to(np.eye(m), (50, m, m))
+    np.testing.assert_allclose(np.einsum("ikm,ikl->iml", v, v), eye, atol=1e-13)
+    assert m <= JACOBI_MAX_M
+    jac = JacobianBlocks(jnp.asarray(rng.normal(size=(50, n, n))),
+                         jnp.asarray(rng.normal(size=(50, 2, n, n))), jnp.asarray(a))  # fmt: skip
+    g_check = jnp.asarray(rng.normal(size=(50, 3, n, n)))
+    b, cond, ill = gain(jac, g_check, rcond=1e-6)
+    u_, sv, vt = np.linalg.svd(a, full_matrices=False)
+    lam = 1e-6 * sv[:, :1]
+    pinv = np.einsum("ikm,ik,ink->imn", vt, sv / (sv**2 + lam**2 + 1e-300), u_)
+    rhs = np.asarray(g_check - state_blocks(jac))
+    expected = np.einsum("imn,isnl->isml", pinv, rhs)
+    # agent 1's null direction enters as s_min/λ² with s_min at rounding level, which
+    # differs between the two SVDs: compare it only to the regularisation level
+    keep = np.arange(50) != 1
+    np.testing.assert_allclose(np.asarray(b)[keep], expected[keep], rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(b)[1], expected[1], atol=1e-3)
+    assert bool(ill[0]) and np.isinf(cond[0]) and (m == 1 or bool(ill[1]))

@@ -285,7 +285,7 @@ def test_chunk_size_does_not_change_results():
     state = random_state(whole, rng, k=4)
     obs = Observation(state.k, state.y_prev + 0.1, jnp.ones(N, bool))
     u_ref, s_ref = batched_step(whole, state, obs)
-    for chunk in (5,):  # 5 does not divide N = 12: a padded last chunk
+    for chunk in (5, 7):  # balanced: 3 chunks of 4, 2 chunks of 6 (padding: test_iddottc)
         ctrl = IDDOTTC(model, chunk_size=chunk, **kw)
         u, s = batched_step(ctrl, state, obs)
         np.testing.assert_allclose(np.asarray(u), np.asarray(u_ref), atol=1e-10, err_msg=f"{chunk}")

@@ -23,7 +23,7 @@ import numpy as np
 
 LocalFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
 
-# Above this many rows (N * n) spectral norms use power iteration instead of a dense SVD.
+# Above this many rows (N * n) spectral norms use Lanczos instead of a dense SVD.
 DENSE_NORM_LIMIT = 512
 
 
@@ -127,14 +127,21 @@ def spectral_norm(
     support: jax.Array,
     smask: jax.Array,
     *,
-    iterations: int = 60,
+    iterations: int = 16,
     v0: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array]:
-    """Induced 2-norm of a square block-sparse matrix (N, S, n, n).
+    """Induced 2-norm of a square block-sparse matrix M (N, S, n, n).
 
-    Exact (dense SVD) when ``N n <= DENSE_NORM_LIMIT``; otherwise ``iterations``
-    steps of power iteration on ``MᵀM`` (O(N) each), warm-started from ``v0``.
-    Returns ``(norm, v)``; ``v`` warm-starts the next call.
+    Exact (dense SVD) when ``N n <= DENSE_NORM_LIMIT``. Otherwise ``iterations``
+    steps of Golub–Kahan–Lanczos bidiagonalisation started from ``v0`` (O(N) each:
+    one product with M and one with Mᵀ, like a power-iteration step), with full
+    reorthogonalisation of both bases, and the largest singular value of the small
+    bidiagonal matrix. The estimate never exceeds ‖M‖ (to rounding) and converges
+    much faster than power iteration: roughly as power iteration with a gap
+    ``√(1 − σ₂²/σ₁²)`` instead of ``1 − σ₂²/σ₁²``, and it is exact once the Krylov
+    space holds the top singular vector (always when ``iterations ≥ N n``).
+    Returns ``(norm, v)``; ``v``, the Ritz vector of the largest singular value,
+    warm-starts the next call (the step's matrices change slowly).
     """
     n_agents, _, r, n = blocks.shape
     if v0 is None:
@@ -142,14 +149,36 @@ def spectral_norm(
     if n_agents * r <= DENSE_NORM_LIMIT:
         dense = block_to_dense(blocks, support, smask)
         return jnp.linalg.norm(dense, ord=2), v0
+    dt = blocks.dtype
+    tiny = jnp.finfo(dt).tiny
+    k = iterations
 
-    def body(_: int, v: jax.Array) -> jax.Array:
-        w = block_rmatvec(blocks, support, smask, block_matvec(blocks, support, smask, v))
-        return w / jnp.maximum(jnp.linalg.norm(w), jnp.finfo(w.dtype).tiny)
+    def orthogonalise(w: jax.Array, basis: jax.Array) -> jax.Array:
+        # classical Gram–Schmidt twice ("twice is enough"); unused rows of basis are 0
+        for _ in range(2):
+            w = w - jnp.tensordot(jnp.tensordot(basis, w, axes=2), basis, axes=1)
+        return w
 
-    v = v0 / jnp.maximum(jnp.linalg.norm(v0), jnp.finfo(v0.dtype).tiny)
-    v = jax.lax.fori_loop(0, iterations, body, v)
-    return jnp.linalg.norm(block_matvec(blocks, support, smask, v)), v
+    def body(j: int, carry: tuple) -> tuple:
+        V, U, alphas, betas = carry
+        u = orthogonalise(block_matvec(blocks, support, smask, V[j]), U)
+        a = jnp.linalg.norm(u)
+        U = U.at[j].set(u / jnp.maximum(a, tiny))
+        w = orthogonalise(block_rmatvec(blocks, support, smask, U[j]), V)
+        b = jnp.linalg.norm(w)
+        V = V.at[j + 1].set(w / jnp.maximum(b, tiny))
+        return V, U, alphas.at[j].set(a), betas.at[j].set(b)
+
+    v = v0 / jnp.maximum(jnp.linalg.norm(v0), tiny)
+    V = jnp.zeros((k + 1, n_agents, n), dt).at[0].set(v)
+    U = jnp.zeros((k, n_agents, r), dt)
+    zeros = jnp.zeros((k,), dt)
+    V, U, alphas, betas = jax.lax.fori_loop(0, k, body, (V, U, zeros, zeros))
+    bidiagonal = jnp.diag(alphas) + jnp.diag(betas[:-1], 1)  # M V_k = U_k B_k
+    _, sv, vt = jnp.linalg.svd(bidiagonal)
+    ritz = jnp.tensordot(vt[0], V[:k], axes=1)
+    ritz = jnp.where(jnp.linalg.norm(ritz) > tiny, ritz, v)  # M = 0: keep the start
+    return sv[0], ritz
 
 
 def row_inf_norms(blocks: jax.Array, smask: jax.Array) -> jax.Array:
@@ -176,14 +205,18 @@ class AgentMap:
 
 
 def chunked_map(fn: Callable[..., object], n_agents: int, chunk: int, *args: object) -> object:
-    """Apply ``fn`` to agents in chunks of ``chunk`` (a ``lax.map`` over chunks).
+    """Apply ``fn`` to agents in chunks of at most ``chunk`` (a ``lax.map`` over chunks).
 
     Every leaf of ``args`` has a leading axis of length N; ``fn`` receives the same
-    structure with leading axis ``chunk`` and returns a pytree of such arrays. N is
-    padded to a multiple of ``chunk`` with copies of agent 0 (their results are
-    dropped), so the result is exactly ``fn`` on all agents, whatever ``chunk``.
+    structure with leading axis ``c`` and returns a pytree of such arrays. The chunks
+    are balanced, ``c = ⌈N / ⌈N / chunk⌉⌉``, so that N = 10,000 with ``chunk=1024``
+    runs 10 chunks of 1,000 and needs no padding (padding concatenates a copy of every
+    leaf, the weights included, each call). Otherwise N is padded to a multiple of c
+    with copies of agent 0 (their results are dropped), so the result is exactly
+    ``fn`` on all agents, whatever ``chunk``.
     """
     n_chunks = -(-n_agents // chunk)
+    chunk = -(-n_agents // n_chunks)
     pad = n_chunks * chunk - n_agents
 
     def split(a: jax.Array) -> jax.Array:

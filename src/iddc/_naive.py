@@ -20,7 +20,7 @@ length ``n + n d_i + m``):
   controller solves on the nodes' polynomial interpolant with a fixed iteration
   count (``alpha_refine``); this is the converged answer on the true residual;
 - (42): the spectral norm exactly (dense for small systems, ARPACK on the sparse
-  matrix otherwise), where the batched step may use power iteration;
+  matrix otherwise), where the batched step uses Lanczos steps;
 - (47): the Tikhonov-filtered SVD solve of the controller, with ``numpy.linalg.svd``.
 
 Options of :class:`~iddc.IDDOTTC` that this reference does not know raise
@@ -51,7 +51,7 @@ PERFORMANCE_OPTIONS = frozenset({"chunk_size", "record_matrices", "label", "iter
 #: Controller options this reference implements.
 _IMPLEMENTED = frozenset(
     {"model", "beta", "c", "eps", "feedback", "norm", "alpha_grid", "alpha_refine", "rcond",
-     "power_iterations", "dtype"}
+     "norm_iterations", "dtype"}
 )  # fmt: skip
 #: Below this many rows the spectral norm is a dense SVD, above it ARPACK.
 _DENSE_ROWS = 512

@@ -229,7 +229,7 @@ def barycentric(values: jax.Array, nodes: jax.Array, x: jax.Array) -> jax.Array:
     hit = diff == 0
     c = w.reshape(expand) / jnp.where(hit, 1.0, diff)
     p = jnp.sum(c * values, axis=0) / jnp.sum(c, axis=0)
-    at_node = jnp.take_along_axis(values, jnp.argmax(hit, axis=0)[None], axis=0)[0]
+    at_node = jnp.sum(jnp.where(hit, values, 0.0), axis=0)  # the nodes are distinct
     return jnp.where(jnp.any(hit, axis=0), at_node, p)
 
 

@@ -1,41 +1,88 @@
 """The model in agent-wise form, for chunked evaluation over agents.
 
-``agent_form(model)`` returns ``(leaves, fn)``: ``leaves`` is a pytree whose every
-leaf has a leading axis of length N (agent i's weights, normalisation and mask), and
-``fn(leaves_c, y, phi, u)`` evaluates ``f̂`` for any subset ("chunk") of agents given
-their rows of ``leaves`` and of the inputs. The controller evaluates a chunk of
-agents through all its solver passes while their weights stay in cache, instead of
-streaming every agent's weights once per pass.
+``agent_form(model)`` returns an :class:`AgentForm` ``(leaves, fn, fn_reverse)``:
+``leaves`` is a pytree whose every leaf has a leading axis of length N (agent i's
+weights, normalisation and mask), and ``fn(leaves_c, y, phi, u)`` evaluates ``f̂`` for
+any subset ("chunk") of agents given their rows of ``leaves`` and of the inputs. The
+controller evaluates a chunk of agents through all its solver passes while their
+weights stay in cache, instead of streaming every agent's weights once per pass.
+
+``fn_reverse((leaves_c, kernels_t_c), y, phi, u)`` is the same map for reverse-mode
+passes (``jax.vjp``): its pull-back multiplies by copies of the hidden kernels stored
+transposed (``kernels_t``, leading axis N too; see
+:func:`iddc.model._network.transposed_kernels`), the layout in which XLA's CPU backend
+runs the batched backward products 3–6× faster. It has no JVP.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from functools import partial
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 from . import _network
 
-__all__ = ["agent_form"]
+__all__ = ["AgentForm", "agent_form"]
+
+
+class AgentForm(NamedTuple):
+    """``fn(leaves, y, phi, u)`` for forward mode; ``fn_reverse((leaves, kernels_t),
+    y, phi, u)`` for ``jax.vjp``."""
+
+    leaves: Any
+    kernels_t: tuple[jax.Array, ...]
+    fn: Callable[..., jax.Array]
+    fn_reverse: Callable[..., jax.Array]
+
+
+def _regressor(y: jax.Array, phi: jax.Array, u: jax.Array) -> jax.Array:
+    return jnp.concatenate([y, phi.reshape(y.shape[0], -1), u], axis=1)[:, None, :]
 
 
 def _chunk_fn(
     activation: str, leaves: Any, y: jax.Array, phi: jax.Array, u: jax.Array
 ) -> jax.Array:
-    params, x_mean, x_scale, y_scale, mask = leaves
-    C = y.shape[0]
-    x = jnp.concatenate([y, phi.reshape(C, -1), u], axis=1)[:, None, :]
-    fn = partial(_network.agent_fhat, activation=activation)
-    return jax.vmap(fn)(params, x_mean, x_scale, y_scale, mask, x)[:, 0]
+    params, x_mean, x_scale, y_scale, mask, z0 = leaves
+
+    def one(p: Any, mu: Any, sc: Any, ys: Any, mk: Any, xi: Any, z: Any) -> jax.Array:
+        return _network.agent_fhat(p, mu, sc, ys, mk, xi, activation, z0=z)
+
+    return jax.vmap(one)(params, x_mean, x_scale, y_scale, mask, _regressor(y, phi, u), z0)[:, 0]
 
 
-def agent_form(model: Any) -> tuple[Any, Callable[..., jax.Array]] | None:
-    """``(leaves, fn)`` for an :class:`iddc.model.Model`; None for anything else."""
+def _chunk_fn_reverse(
+    activation: str, leaves_t: Any, y: jax.Array, phi: jax.Array, u: jax.Array
+) -> jax.Array:
+    (params, x_mean, x_scale, y_scale, mask, z0), kernels_t = leaves_t
+
+    def one(p: Any, mu: Any, sc: Any, ys: Any, mk: Any, xi: Any, kt: Any, z: Any) -> jax.Array:
+        return _network.agent_fhat(p, mu, sc, ys, mk, xi, activation, kernels_t=kt, z0=z)
+
+    x = _regressor(y, phi, u)
+    return jax.vmap(one)(params, x_mean, x_scale, y_scale, mask, x, kernels_t, z0)[:, 0]
+
+
+def agent_form(model: Any, kernels_t: Any = None, z0: Any = None) -> AgentForm | None:
+    """The :class:`AgentForm` of an :class:`iddc.model.Model`; None for anything else.
+
+    ``kernels_t``: the model's :func:`~iddc.model._network.transposed_kernels` if
+    already at hand (a controller keeps them), else they are computed here. ``z0``:
+    its :func:`~iddc.model._network.origin_outputs`, a constant of inference passes
+    (then parameter gradients through the form miss z0's part); None: every
+    evaluation computes it (exact gradients).
+    """
     if not all(hasattr(model, a) for a in ("params", "x_mean", "x_scale", "y_scale")):
         return None
+    if kernels_t is None:
+        kernels_t = _network.transposed_kernels(model.params)
     mask = jnp.asarray(model.regressor_mask())
-    leaves = (model.params, model.x_mean, model.x_scale, model.y_scale, mask)
-    return leaves, partial(_chunk_fn, model.activation)
+    leaves = (model.params, model.x_mean, model.x_scale, model.y_scale, mask, z0)
+    return AgentForm(
+        leaves,
+        tuple(kernels_t),
+        partial(_chunk_fn, model.activation),
+        partial(_chunk_fn_reverse, model.activation),
+    )

@@ -121,11 +121,61 @@ def unflatten(flat: dict[str, Any], n_hidden: int) -> Params:
     }
 
 
-def _z(params_i: Params, v: jax.Array, act: Callable[[jax.Array], jax.Array]) -> jax.Array:
-    """``W v + MLP(v)`` for one agent; v (B, p) -> (B, n)."""
+@jax.custom_vjp
+def _dense_t(h: jax.Array, w: jax.Array, w_t: jax.Array) -> jax.Array:
+    """``h @ w`` whose pull-back applies the stored transpose: ``ḡ ↦ ḡ @ w_t``.
+
+    ``w_t`` must equal ``w.T`` (a copy in that layout): the backward product then
+    contracts the copy's middle axis, the layout XLA's CPU backend runs fast (see the
+    module docstring), instead of ``ḡ @ w.T``. Reverse mode only (no JVP rule).
+    """
+    return h @ w
+
+
+def _dense_t_fwd(h: jax.Array, w: jax.Array, w_t: jax.Array) -> tuple[jax.Array, tuple]:
+    return h @ w, (h, w_t)
+
+
+def _dense_t_bwd(res: tuple, g: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    h, w_t = res
+    return g @ w_t, h.T @ g, jnp.zeros_like(w_t)
+
+
+_dense_t.defvjp(_dense_t_fwd, _dense_t_bwd)
+
+
+def transposed_kernels(params: Params) -> tuple[jax.Array, ...]:
+    """The hidden kernels in the transposed layout ``(N, fan_out, fan_in)``, copied:
+    what :func:`agent_fhat` takes as ``kernels_t`` for fast reverse-mode passes."""
+    return tuple(jnp.swapaxes(layer["w"], 1, 2).copy() for layer in params["hidden"])
+
+
+def origin_outputs(
+    params: Params, x_mean: jax.Array, x_scale: jax.Array, mask: jax.Array, activation: str
+) -> jax.Array:
+    """``z_i(v(0))`` for every agent, (N, 1, n): the network at the normalised origin,
+    which :func:`agent_fhat` subtracts. A pass over every weight for one point (a
+    batched GEMV, memory-bound), so a controller computes it once, not every step."""
+
+    def one(p: Params, mu: jax.Array, sc: jax.Array, mk: jax.Array) -> jax.Array:
+        v0 = jnp.where(mk, (0.0 - mu) / sc, 0.0)[None]
+        return _z(p, v0, ACTIVATIONS[activation])
+
+    return jax.vmap(one)(params, x_mean, x_scale, mask)
+
+
+def _z(
+    params_i: Params,
+    v: jax.Array,
+    act: Callable[[jax.Array], jax.Array],
+    kernels_t: Sequence[jax.Array] | None = None,
+) -> jax.Array:
+    """``W v + MLP(v)`` for one agent; v (B, p) -> (B, n). With ``kernels_t`` (this
+    agent's :func:`transposed_kernels`) the hidden products pull back through them."""
     h = v
-    for layer in params_i["hidden"]:
-        h = act(h @ layer["w"] + layer["b"])
+    for k, layer in enumerate(params_i["hidden"]):
+        a = h @ layer["w"] if kernels_t is None else _dense_t(h, layer["w"], kernels_t[k])
+        h = act(a + layer["b"])
     return h @ params_i["out"]["w"].T + v @ params_i["linear"].T
 
 
@@ -146,12 +196,21 @@ def agent_fhat(
     mask: jax.Array,
     x: jax.Array,
     activation: str,
+    kernels_t: Sequence[jax.Array] | None = None,
+    z0: jax.Array | None = None,
 ) -> jax.Array:
-    """``f̂_i(x)`` in output units for one agent; x (B, p) raw regressors -> (B, n)."""
+    """``f̂_i(x)`` in output units for one agent; x (B, p) raw regressors -> (B, n).
+
+    ``kernels_t`` (the agent's :func:`transposed_kernels`): the same values, with
+    pull-backs through the transposed copies (for reverse mode; no JVP then).
+    ``z0`` (the agent's :func:`origin_outputs`): ``z(v(0))`` precomputed, a constant
+    (a controller's inference passes; parameter gradients then miss its part)."""
     act = ACTIVATIONS[activation]
     v = jnp.where(mask, (x - x_mean) / x_scale, 0.0)
     v0 = jnp.where(mask, (jnp.zeros_like(x[:1]) - x_mean) / x_scale, 0.0)
-    diff = _z(params_i, v, act) - _z(params_i, v0, act)
+    if z0 is None:
+        z0 = _z(params_i, v0, act, kernels_t)
+    diff = _z(params_i, v, act, kernels_t) - z0
     # exactly 0 at the origin (rounding of the two evaluations may differ), same derivative
     at_origin = jnp.all(v == v0, axis=-1, keepdims=True)
     diff = diff - jax.lax.stop_gradient(jnp.where(at_origin, diff, 0.0))

@@ -17,10 +17,11 @@ def matrix_norm(
     norm: str,
     *,
     v0: jax.Array | None = None,
-    iterations: int = 60,
+    iterations: int = 20,
 ) -> tuple[jax.Array, jax.Array]:
     """Norm of a square block-sparse matrix: spectral (``"global"``) or induced ∞
-    (``"local"``, the largest block-row ∞-norm). Returns (norm, power-iteration vector)."""
+    (``"local"``, the largest block-row ∞-norm). Returns (norm, the Lanczos start
+    vector for the next call)."""
     if norm == "global":
         return spectral_norm(blocks, support, smask, iterations=iterations, v0=v0)
     v = v0 if v0 is not None else jnp.ones((blocks.shape[0], blocks.shape[-1]), blocks.dtype)
@@ -37,7 +38,7 @@ def contraction_target(
     *,
     norm: str = "global",
     v0: jax.Array | None = None,
-    iterations: int = 60,
+    iterations: int = 20,
 ) -> tuple[jax.Array, jax.Array]:
     """Eq. (42): ``Ǧ(k) = D / ((1 + β + ‖E(k−1)‖) ‖D‖)``, ``D = 2Ĝ(k−1) − Ĝ(k−2)``.
 
@@ -54,7 +55,7 @@ def contraction_target(
 
     Returns
     -------
-    (Ǧ(k) blocks (N, S, n, n), power-iteration vector for the next call).
+    (Ǧ(k) blocks (N, S, n, n), Lanczos start vector for the next call).
     """
     d = 2.0 * g_prev - g_prev2
     tiny = jnp.finfo(d.dtype).tiny

@@ -86,7 +86,7 @@ class IDDOTTCState(NamedTuple):
     g_prev: jax.Array  # Ĝ(k−1) (after this step's estimate)
     g_prev2: jax.Array  # Ĝ(k−2)
     g_check: jax.Array  # Ǧ(k) of the last step
-    power_vector: jax.Array  # warm start of the spectral-norm power iteration
+    norm_vector: jax.Array  # warm start of the spectral-norm (Lanczos) iteration
     # per-step diagnostics of the last step
     alpha: jax.Array  # α̂(k−1), (N, n)
     g_hat_norm: jax.Array  # ‖Ĝ(k−1)‖
@@ -136,8 +136,11 @@ class IDDOTTC(Controller):
         Levenberg–Marquardt iterations of the reference-input solve (32).
     rcond : float
         Relative Tikhonov level of the gain solve (47).
-    power_iterations : int
-        Power-iteration steps for the spectral norm when N·n is large.
+    norm_iterations : int, default 20
+        Lanczos (Golub–Kahan) steps for the spectral norm of (42) when N·n > 512
+        (dense SVD below), warm-started from the previous step's Ritz vector; 20
+        steps are accurate to ~1e-6 from a cold start on random block-sparse
+        matrices (60 power-iteration steps, the earlier method: ~3e-4).
     compensation : {None, "residual"}
         Beyond the paper: subtract the last measured one-step model error from the
         target of (32) (:mod:`._compensation`). In the predicted timing the residual
@@ -151,11 +154,18 @@ class IDDOTTC(Controller):
         RLS forgetting factor λ.
     adapt_rate : float in (0, 1)
         SGD step size (normalised units).
-    chunk_size : int or None, default 64
-        Agents evaluated together through all solver passes of a step (a
-        ``lax.map`` over chunks), so that their network weights stay in cache;
-        None evaluates all agents in one batch. Results do not depend on it.
-        Only a learned :class:`iddc.model.Model` is chunked.
+    chunk_size : int or None, default 1024
+        At most this many agents go through each model pass together (a ``lax.map``
+        over balanced chunks, :func:`iddc._local.chunked_map`), so that a pass's
+        intermediates stay in cache at large N; None evaluates all agents in one
+        batch. Results do not depend on it. Only a learned
+        :class:`iddc.model.Model` is chunked. The default is measured
+        (``benchmarks/step_latency.py --chunk-size``, this project's 2-core
+        machine): with two model passes per step small chunks only add overhead
+        (N = 1,000: 34 ms per step with chunks of 64, 27 ms unchunked), while at
+        N = 10,000 chunks of 1,000 beat one batch (287 vs 380 ms). A learned model's
+        hidden kernels are also kept transposed (one more copy of them) for the
+        reverse-mode Jacobian pass, and its outputs at the origin precomputed.
     record_matrices : bool
         Record the support blocks of B, Ǧ, Ĝ and the norms ‖Ĝ‖, ‖Ǧ‖, δ_p every step
         (needed by the Theorem 2 monitor); turn off for speed at large N.
@@ -181,7 +191,7 @@ class IDDOTTC(Controller):
     alpha_refine: int = eqx.field(static=True)
     iterations: int = eqx.field(static=True)
     rcond: float = eqx.field(static=True)
-    power_iterations: int = eqx.field(static=True)
+    norm_iterations: int = eqx.field(static=True)
     compensation: str | None = eqx.field(static=True)
     residual_filter: float = eqx.field(static=True)
     adaptation: str | None = eqx.field(static=True)
@@ -198,6 +208,8 @@ class IDDOTTC(Controller):
     _degrees: np.ndarray
     _lo: np.ndarray
     _hi: np.ndarray
+    _kernels_t: tuple[jax.Array, ...] | None
+    _z0: jax.Array | None
 
     def __init__(
         self,
@@ -212,13 +224,13 @@ class IDDOTTC(Controller):
         alpha_refine: int = 6,
         iterations: int = 20,
         rcond: float = 1e-6,
-        power_iterations: int = 60,
+        norm_iterations: int = 20,
         compensation: str | None = None,
         residual_filter: float = 0.0,
         adaptation: str | None = None,
         forgetting: float = 0.99,
         adapt_rate: float = 1e-2,
-        chunk_size: int | None = 64,
+        chunk_size: int | None = 1024,
         record_matrices: bool = True,
         dtype: Any = None,
         label: str = "iddottc",
@@ -252,7 +264,7 @@ class IDDOTTC(Controller):
             ("alpha_grid", alpha_grid, 2),
             ("alpha_refine", alpha_refine, 0),
             ("iterations", iterations, 1),
-            ("power_iterations", power_iterations, 1),
+            ("norm_iterations", norm_iterations, 1),
         ):
             if not isinstance(v, int | np.integer) or v < low:
                 raise ParameterError(f"{label_} must be an integer >= {low}; got {v!r}")
@@ -284,7 +296,7 @@ class IDDOTTC(Controller):
         self.alpha_refine = int(alpha_refine)
         self.iterations = int(iterations)
         self.rcond = float(rcond)
-        self.power_iterations = int(power_iterations)
+        self.norm_iterations = int(norm_iterations)
         self.compensation = compensation
         self.residual_filter = float(residual_filter)
         self.adaptation = adaptation
@@ -301,6 +313,20 @@ class IDDOTTC(Controller):
         self._degrees = graph.in_degrees.astype(float)
         self._lo = np.asarray(model.u_lower, dtype=float)
         self._hi = np.asarray(model.u_upper, dtype=float)
+        # a learned model's hidden kernels, transposed once, for the reverse-mode pass
+        # (recomputed in the step when SGD adapts them)
+        from ...model._agentwise import agent_form
+
+        form = agent_form(model) if adaptation != "sgd" else None
+        self._kernels_t = None if form is None else form.kernels_t
+        # and the network at the origin, z(v(0)), a constant unless the model adapts
+        self._z0 = None
+        if form is not None and adaptation is None:
+            from ...model._network import origin_outputs
+
+            self._z0 = origin_outputs(
+                model.params, model.x_mean, model.x_scale, form.leaves[4], model.activation
+            )
 
     # ----------------------------------------------------------------- presets
     @classmethod
@@ -353,22 +379,31 @@ class IDDOTTC(Controller):
         model = adapted_model(self.adaptation, self.model, state.adapt)
         return lambda y, phi, u: model.local(y, phi, u).astype(self.dtype)
 
-    def _per_agent(self, state: IDDOTTCState, fn: Any, work: Any, *args: Any) -> Any:
+    def _per_agent(self, state: IDDOTTCState, work: Any, *args: Any, reverse: bool = False) -> Any:
         """``work(fn, *args)`` on all agents, in chunks of ``chunk_size`` when the model
-        has an agent-wise form (every leaf of ``args`` has a leading axis N)."""
+        has an agent-wise form (every leaf of ``args`` has a leading axis N).
+
+        ``reverse``: ``work`` differentiates ``fn`` in reverse mode only; a learned
+        model then pulls back through its transposed kernels (faster; no JVP).
+        """
         from ...model._agentwise import agent_form
 
         n_agents = self.model.graph.n_agents
         model = adapted_model(self.adaptation, self.model, state.adapt)
-        form = agent_form(model) if self.chunk_size is not None else None
-        if form is None or n_agents <= self.chunk_size:
-            return work(fn, *args)
-        leaves, fc = form
+        # the transposed kernels are computed here (unused ones compile away) only when
+        # SGD adapts the hidden layers, z(v(0)) only when the model adapts
+        form = agent_form(model, self._kernels_t, self._z0)
+        if form is None:  # a plant or another local map: plain autodiff, no chunks
+            return work(self._local_of(state), *args)
+        leaves = (form.leaves, form.kernels_t) if reverse else form.leaves
+        fc = form.fn_reverse if reverse else form.fn
         dt = self.dtype
 
         def chunk(lv: Any, *a: Any) -> Any:
             return work(lambda y, phi, u: fc(lv, y, phi, u).astype(dt), *a)
 
+        if self.chunk_size is None or n_agents <= self.chunk_size:
+            return chunk(leaves, *args)
         return chunked_map(chunk, n_agents, self.chunk_size, leaves, *args)
 
     def _arrays(self) -> tuple[jax.Array, ...]:
@@ -417,7 +452,7 @@ class IDDOTTC(Controller):
             g_prev=zeros_g,
             g_prev2=zeros_g,
             g_check=zeros_g,
-            power_vector=jnp.ones((n_agents, n), dt),
+            norm_vector=jnp.ones((n_agents, n), dt),
             alpha=jnp.zeros((n_agents, n), dt),
             g_hat_norm=jnp.asarray(jnp.nan, dt),
             g_check_norm=jnp.asarray(jnp.nan, dt),
@@ -456,7 +491,7 @@ class IDDOTTC(Controller):
             return jnp.moveaxis(h, 0, 1), fx  # agents first, for the chunks
 
         h_nodes, f_prev = self._per_agent(
-            state, fn, nodes_work, tuple(x_star_prev), tuple(x_prev), tuple(d)
+            state, nodes_work, tuple(x_star_prev), tuple(x_prev), tuple(d)
         )
         # at k = 0 the preset y(0) is known
         y_hat = jnp.where(k >= 1, f_prev, y)
@@ -507,8 +542,8 @@ class IDDOTTC(Controller):
             )  # fmt: skip
 
         g_new, _, jac_mid = self._per_agent(
-            state, fn, rows_work, tuple(x_star_prev), tuple(x_prev), tuple(d), state.b_prev,
-            target_err, alpha, mask, tuple(z_mid),
+            state, rows_work, tuple(x_star_prev), tuple(x_prev), tuple(d), state.b_prev,
+            target_err, alpha, mask, tuple(z_mid), reverse=True,
         )  # fmt: skip
         have_g = k >= 1
         g_prev = jnp.where(have_g, g_new, state.g_prev)
@@ -517,18 +552,18 @@ class IDDOTTC(Controller):
         g_hat_norm = delta_p = nan
         if self.record_matrices:  # monitor series (diagnostics only; off for speed)
             g_hat_norm, _ = matrix_norm(
-                g_new, support, smask, self.norm, v0=state.power_vector,
-                iterations=self.power_iterations,
+                g_new, support, smask, self.norm, v0=state.norm_vector,
+                iterations=self.norm_iterations,
             )  # fmt: skip
             delta_p, _ = matrix_norm(
-                g_new - state.g_check, support, smask, self.norm, v0=state.power_vector,
-                iterations=self.power_iterations,
+                g_new - state.g_check, support, smask, self.norm, v0=state.norm_vector,
+                iterations=self.norm_iterations,
             )  # fmt: skip
 
         # (42): Ǧ(k); (47): B(k) from F̌ at the midpoint.
         g_check, pv = contraction_target(
             g_prev, g_prev2, state.e_prev, self.beta, support, smask, norm=self.norm,
-            v0=state.power_vector, iterations=self.power_iterations,
+            v0=state.norm_vector, iterations=self.norm_iterations,
         )  # fmt: skip
         b_new, cond, ill = gain(jac_mid, g_check, rcond=self.rcond)
 
@@ -558,7 +593,7 @@ class IDDOTTC(Controller):
         g_check_norm = nan
         if self.record_matrices:
             g_check_norm = matrix_norm(
-                g_check, support, smask, self.norm, v0=pv, iterations=self.power_iterations
+                g_check, support, smask, self.norm, v0=pv, iterations=self.norm_iterations
             )[0]
         new = IDDOTTCState(
             k=k + 1,
@@ -573,7 +608,7 @@ class IDDOTTC(Controller):
             g_prev=g_prev,
             g_prev2=g_prev2,
             g_check=g_check,
-            power_vector=jnp.where(designing, pv, state.power_vector),
+            norm_vector=jnp.where(designing, pv, state.norm_vector),
             alpha=jnp.where(have_g, alpha, 0.0),
             g_hat_norm=jnp.where(have_g, g_hat_norm, nan),
             g_check_norm=jnp.where(designing, g_check_norm, nan),

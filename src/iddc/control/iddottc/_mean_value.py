@@ -28,7 +28,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ..._local import JacobianBlocks, LocalFn, block_matvec, jacobian_blocks, state_blocks
+from ..._local import JacobianBlocks, LocalFn, block_matvec, state_blocks
 from .._solvers import chebyshev_nodes, interpolated_root_or_min
 
 __all__ = [
@@ -78,23 +78,33 @@ def jacobian_rows_at(
 ) -> Any:
     """Jacobian blocks whose row j of agent i is taken at ``ẑ_ij`` (37).
 
-    The n points ``ẑ_·j`` (and ``extra``, one more point per agent, if given) go
-    through the model in one batched forward-mode pass. Returns the blocks, or
-    ``(blocks, blocks at extra)`` when ``extra`` is given.
+    Reverse mode: row j is needed only at its own point, so one pull-back with the
+    cotangent ``e_j`` per point gives it (and ``extra``, one more point per agent if
+    given, takes n pull-backs, one per row): 2n vectors through the network where
+    forward mode needs ``(n + 1)(1 + p)``. All points go through ``fn`` in one
+    batched ``jax.vjp``. Returns the blocks, or ``(blocks, blocks at extra)`` when
+    ``extra`` is given.
     """
-    n = alpha.shape[1]
+    n_agents, n = alpha.shape
     pts = [x_star.lerp(x, alpha[:, j]) for j in range(n)]
+    eye = jnp.eye(n, dtype=alpha.dtype)
+    cots = [eye] if extra is None else [eye, eye]
     if extra is not None:
-        pts.append(extra)
-    jac = jax.vmap(lambda z: jacobian_blocks(fn, z.y, z.phi, z.u, mask))(Regressor.stack(pts))
-    rows = JacobianBlocks(
-        jnp.stack([jac.fy[j][:, j] for j in range(n)], axis=1),
-        jnp.stack([jac.fphi[j][:, :, j] for j in range(n)], axis=2),
-        jnp.stack([jac.fu[j][:, j] for j in range(n)], axis=1),
-    )
+        pts += [extra] * n
+    cot = jnp.broadcast_to(jnp.concatenate(cots)[:, None, :], (len(pts), n_agents, n))
+    _, pull = jax.vjp(jax.vmap(fn), *Regressor.stack(pts))
+    gy, gphi, gu = pull(cot)  # (points, N, ·): point q's row j(q) of every agent
+    gphi = jnp.where(mask[None, :, :, None], gphi, 0.0)
+
+    def blocks(q: slice) -> JacobianBlocks:
+        return JacobianBlocks(
+            jnp.moveaxis(gy[q], 0, 1), jnp.moveaxis(gphi[q], 0, 2), jnp.moveaxis(gu[q], 0, 1)
+        )
+
+    rows = blocks(slice(0, n))
     if extra is None:
         return rows
-    return rows, JacobianBlocks(jac.fy[n], jac.fphi[n], jac.fu[n])
+    return rows, blocks(slice(n, 2 * n))
 
 
 def directional(jac: JacobianBlocks, d: Regressor) -> jax.Array:
