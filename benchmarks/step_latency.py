@@ -112,8 +112,9 @@ def worker(n_requested: int, args: argparse.Namespace) -> dict[str, Any]:
     data = iddc.excite(plant, EXCITATION_STEPS, seed=0)
     model = iddc.fit(data, hidden=(64, 64), epochs=1, quiet=True, dtype=dtype)
     rec["setup_s"] = time.perf_counter() - t
-    chunk = None if args.chunk_size in ("none", "None") else int(args.chunk_size)
-    kw = {} if args.chunk_size == "default" else {"chunk_size": chunk}
+    kw: dict[str, Any] = {}
+    if args.chunk_size != "default":
+        kw["chunk_size"] = None if args.chunk_size.lower() == "none" else int(args.chunk_size)
     ctrl = iddc.IDDOTTC(model, c=-0.3, record_matrices=False, dtype=dtype, **kw)
     rec["chunk_size"] = ctrl.chunk_size
     rec["degree"] = int(plant.graph.max_degree)

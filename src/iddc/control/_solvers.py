@@ -26,6 +26,7 @@ from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .._local import LocalFn
 
@@ -204,13 +205,17 @@ def bounded_scalar_min(
     return alpha, jnp.minimum(value, grid_best)
 
 
-def chebyshev_nodes(count: int, dtype: jnp.dtype, *, eps: float = 1e-6) -> jax.Array:
+def chebyshev_nodes(count: int, dtype: jnp.dtype, *, eps: float = 1e-6) -> np.ndarray:
     """``count`` Chebyshev points of the second kind on ``[eps, 1 − eps]``, increasing
     (both ends included): the nodes on which polynomial interpolation of a smooth
-    function is well conditioned (Lebesgue constant ~ (2/π) log count)."""
-    g = jnp.arange(count, dtype=dtype)
-    t = 0.5 * (1.0 - jnp.cos(jnp.pi * g / (count - 1)))
-    return eps + (1.0 - 2.0 * eps) * t
+    function is well conditioned (Lebesgue constant ~ (2/π) log count).
+
+    A numpy array (computed on the host, a constant of any jitted caller): then
+    :func:`interpolated_root_or_min` builds its interpolation matrix on the host too,
+    instead of every call."""
+    g = np.arange(count, dtype=float)
+    t = 0.5 * (1.0 - np.cos(np.pi * g / (count - 1)))
+    return (eps + (1.0 - 2.0 * eps) * t).astype(jnp.dtype(dtype))
 
 
 def barycentric(values: jax.Array, nodes: jax.Array, x: jax.Array) -> jax.Array:
@@ -234,8 +239,20 @@ def barycentric(values: jax.Array, nodes: jax.Array, x: jax.Array) -> jax.Array:
 
 
 def _barycentric_matrix(nodes: jax.Array, x: jax.Array) -> jax.Array:
-    """(len(x), G) matrix P with ``P @ values = barycentric(values, nodes, x)``."""
+    """(len(x), G) matrix P with ``P @ values = barycentric(values, nodes, x)``; numpy
+    (on the host) when both are numpy arrays."""
     count = nodes.shape[0]
+    if isinstance(nodes, np.ndarray) and isinstance(x, np.ndarray):
+        w = np.where(np.arange(count) % 2 == 0, 1.0, -1.0)
+        w[0] *= 0.5
+        w[-1] *= 0.5
+        diff = x[:, None].astype(float) - nodes[None, :].astype(float)
+        hit = diff == 0
+        c = w[None] / np.where(hit, 1.0, diff)
+        c = c / c.sum(axis=1, keepdims=True)
+        rows_hit = hit.any(axis=1)
+        c[rows_hit] = hit[rows_hit].astype(float)
+        return c.astype(nodes.dtype)
     eye = jnp.eye(count, dtype=nodes.dtype)
     return jax.vmap(lambda xi: barycentric(eye, nodes, jnp.full((count,), xi)))(x)
 
@@ -281,12 +298,14 @@ def interpolated_root_or_min(
 
     # 2. the interpolant on the fine grid (node q is fine point q * subdivisions)
     sub = subdivisions
-    frac = jnp.arange(sub, dtype=dtype) / sub
-    fine = jnp.concatenate(
+    xp = np if isinstance(nodes, np.ndarray) else jnp  # host constants when nodes are
+    frac = xp.arange(sub, dtype=dtype) / sub
+    fine = xp.concatenate(
         [(nodes[:-1, None] + frac[None] * (nodes[1:] - nodes[:-1])[:, None]).ravel(), nodes[-1:]]
     )
     n_fine = fine.shape[0]
-    vf = _barycentric_matrix(nodes, fine) @ flat  # (M, K)
+    vf = jnp.asarray(_barycentric_matrix(nodes, fine)) @ flat  # (M, K)
+    nodes, fine = jnp.asarray(nodes), jnp.asarray(fine)
     vf = vf.at[::sub].set(flat)  # exactly the node values at the nodes
     # bracketed: the sign change in the chosen cell whose ends are nearest zero
     win = pair[None] * sub + jnp.arange(sub + 1)[:, None]  # (sub + 1, K)
@@ -342,7 +361,7 @@ def interpolated_root_or_min(
         return a2, x, fa2, fx, n0, n1, n2, k0, k1, k2
 
     carry = (ra, rb, fra, frb, m0, m1, m2, h0, h1, h2)
-    _, xr, _, fxr, _, xm, _, _, hm, _ = jax.lax.fori_loop(0, iterations, body, carry)
+    _, xr, _, fxr, _, xm, _, _, hm, _ = jax.lax.fori_loop(0, iterations, body, carry, unroll=True)
     x_final = jnp.where(bracketed, xr, xm)
     f_final = jnp.where(bracketed, jnp.abs(fxr), jnp.abs(hm))
     cand = jnp.stack([nodes[best], fine[fbest], x_final])

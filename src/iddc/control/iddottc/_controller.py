@@ -183,8 +183,8 @@ class IDDOTTC(Controller):
 
     model: Any
     beta: float = eqx.field(static=True)
-    c: np.ndarray
-    eps: np.ndarray
+    c: jax.Array
+    eps: jax.Array
     feedback: str = eqx.field(static=True)
     norm: str = eqx.field(static=True)
     alpha_grid: int = eqx.field(static=True)
@@ -201,13 +201,13 @@ class IDDOTTC(Controller):
     record_matrices: bool = eqx.field(static=True)
     dtype: Any = eqx.field(static=True)
     label: str = eqx.field(static=True)
-    _index: np.ndarray
-    _mask: np.ndarray
-    _support: np.ndarray
-    _smask: np.ndarray
-    _degrees: np.ndarray
-    _lo: np.ndarray
-    _hi: np.ndarray
+    _index: jax.Array
+    _mask: jax.Array
+    _support: jax.Array
+    _smask: jax.Array
+    _degrees: jax.Array
+    _lo: jax.Array
+    _hi: jax.Array
     _kernels_t: tuple[jax.Array, ...] | None
     _z0: jax.Array | None
 
@@ -288,8 +288,9 @@ class IDDOTTC(Controller):
             raise ParameterError(f"chunk_size must be None or an integer >= 1; got {chunk_size!r}")
         self.model = model
         self.beta = float(beta_v)
-        self.c = c_arr
-        self.eps = eps_arr
+        self.dtype = jnp.dtype(dtype or getattr(model, "dtype", None) or jnp.float32)
+        self.c = jnp.asarray(c_arr, self.dtype)
+        self.eps = jnp.asarray(eps_arr, self.dtype)
         self.feedback = feedback
         self.norm = norm
         self.alpha_grid = int(alpha_grid)
@@ -304,15 +305,18 @@ class IDDOTTC(Controller):
         self.adapt_rate = float(adapt_rate)
         self.chunk_size = None if chunk_size is None else int(chunk_size)
         self.record_matrices = bool(record_matrices)
-        self.dtype = jnp.dtype(dtype or getattr(model, "dtype", None) or jnp.float32)
         self.label = label
-        self._index = graph.neighbour_index
-        self._mask = graph.neighbour_mask
-        self._support = graph.support_index
-        self._smask = graph.support_mask
-        self._degrees = graph.in_degrees.astype(float)
-        self._lo = np.asarray(model.u_lower, dtype=float)
-        self._hi = np.asarray(model.u_upper, dtype=float)
+        # device arrays, not numpy: a jitted step takes them as arguments, and numpy
+        # ones would be copied to the device on every call
+        dt = self.dtype
+        self._index = jnp.asarray(graph.neighbour_index)
+        self._mask = jnp.asarray(graph.neighbour_mask)
+        self._support = jnp.asarray(graph.support_index)
+        self._smask = jnp.asarray(graph.support_mask)
+        self._degrees = jnp.asarray(graph.in_degrees, dt)
+        self._lo = jnp.asarray(np.asarray(model.u_lower, dtype=float), dt)
+        self._hi = jnp.asarray(np.asarray(model.u_upper, dtype=float), dt)
+
         # a learned model's hidden kernels, transposed once, for the reverse-mode pass
         # (recomputed in the step when SGD adapts them)
         from ...model._agentwise import agent_form

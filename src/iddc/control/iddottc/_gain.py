@@ -118,7 +118,9 @@ def jacobi_svd(a: jax.Array, sweeps: int | None = None) -> tuple[jax.Array, jax.
                 w, v = rotate(w, v, p, q)
         return w, v
 
-    w, v = jax.lax.fori_loop(0, sweeps, sweep, (a, v)) if sweeps else (a, v)
+    # unrolled when short: straight-line code fuses across rotations (fewer kernels)
+    unroll = sweeps * m * (m - 1) // 2 <= 24
+    w, v = jax.lax.fori_loop(0, sweeps, sweep, (a, v), unroll=unroll) if sweeps else (a, v)
     return w, jnp.sqrt(jnp.sum(w * w, axis=1)), v
 
 
