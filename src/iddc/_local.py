@@ -127,7 +127,7 @@ def spectral_norm(
     support: jax.Array,
     smask: jax.Array,
     *,
-    iterations: int = 16,
+    iterations: int = 20,
     v0: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array]:
     """Induced 2-norm of a square block-sparse matrix M (N, S, n, n).

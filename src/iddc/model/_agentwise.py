@@ -1,11 +1,12 @@
 """The model in agent-wise form, for chunked evaluation over agents.
 
-``agent_form(model)`` returns an :class:`AgentForm` ``(leaves, fn, fn_reverse)``:
-``leaves`` is a pytree whose every leaf has a leading axis of length N (agent i's
-weights, normalisation and mask), and ``fn(leaves_c, y, phi, u)`` evaluates ``f̂`` for
-any subset ("chunk") of agents given their rows of ``leaves`` and of the inputs. The
-controller evaluates a chunk of agents through all its solver passes while their
-weights stay in cache, instead of streaming every agent's weights once per pass.
+``agent_form(model)`` returns an :class:`AgentForm`
+``(leaves, kernels_t, fn, fn_reverse)``: ``leaves`` is a pytree whose every leaf has a
+leading axis of length N (agent i's weights, normalisation and mask), and
+``fn(leaves_c, y, phi, u)`` evaluates ``f̂`` for any subset ("chunk") of agents given
+their rows of ``leaves`` and of the inputs. The controller runs each model pass over
+balanced chunks of agents (``chunk_size``), so that at large N a pass's
+intermediates stay in cache.
 
 ``fn_reverse((leaves_c, kernels_t_c), y, phi, u)`` is the same map for reverse-mode
 passes (``jax.vjp``): its pull-back multiplies by copies of the hidden kernels stored
