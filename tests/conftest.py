@@ -11,6 +11,7 @@ import os
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import jax
+import pytest
 
 jax.config.update("jax_enable_x64", True)
 
@@ -37,9 +38,6 @@ if os.environ.get("HYPOTHESIS_MAX_EXAMPLES"):  # e.g. a long profile cut to fit 
     )  # fmt: skip
     _profile = f"{_profile}-sized"
 settings.load_profile(_profile)
-
-
-import pytest  # noqa: E402
 
 
 @pytest.fixture(autouse=True, scope="module")

@@ -210,9 +210,9 @@ def chebyshev_nodes(count: int, dtype: jnp.dtype, *, eps: float = 1e-6) -> np.nd
     (both ends included): the nodes on which polynomial interpolation of a smooth
     function is well conditioned (Lebesgue constant ~ (2/π) log count).
 
-    A numpy array (computed on the host, a constant of any jitted caller): then
-    :func:`interpolated_root_or_min` builds its interpolation matrix on the host too,
-    instead of every call."""
+    A numpy array (computed on the host, a constant of any jitted caller), so that
+    :func:`interpolated_root_or_min` builds its interpolation matrix once, at trace
+    time, not in every call."""
     g = np.arange(count, dtype=float)
     t = 0.5 * (1.0 - np.cos(np.pi * g / (count - 1)))
     return (eps + (1.0 - 2.0 * eps) * t).astype(jnp.dtype(dtype))
@@ -239,20 +239,8 @@ def barycentric(values: jax.Array, nodes: jax.Array, x: jax.Array) -> jax.Array:
 
 
 def _barycentric_matrix(nodes: jax.Array, x: jax.Array) -> jax.Array:
-    """(len(x), G) matrix P with ``P @ values = barycentric(values, nodes, x)``; numpy
-    (on the host) when both are numpy arrays."""
+    """(len(x), G) matrix P with ``P @ values = barycentric(values, nodes, x)``."""
     count = nodes.shape[0]
-    if isinstance(nodes, np.ndarray) and isinstance(x, np.ndarray):
-        w = np.where(np.arange(count) % 2 == 0, 1.0, -1.0)
-        w[0] *= 0.5
-        w[-1] *= 0.5
-        diff = x[:, None].astype(float) - nodes[None, :].astype(float)
-        hit = diff == 0
-        c = w[None] / np.where(hit, 1.0, diff)
-        c = c / c.sum(axis=1, keepdims=True)
-        rows_hit = hit.any(axis=1)
-        c[rows_hit] = hit[rows_hit].astype(float)
-        return c.astype(nodes.dtype)
     eye = jnp.eye(count, dtype=nodes.dtype)
     return jax.vmap(lambda xi: barycentric(eye, nodes, jnp.full((count,), xi)))(x)
 
@@ -298,14 +286,18 @@ def interpolated_root_or_min(
 
     # 2. the interpolant on the fine grid (node q is fine point q * subdivisions)
     sub = subdivisions
-    xp = np if isinstance(nodes, np.ndarray) else jnp  # host constants when nodes are
-    frac = xp.arange(sub, dtype=dtype) / sub
-    fine = xp.concatenate(
-        [(nodes[:-1, None] + frac[None] * (nodes[1:] - nodes[:-1])[:, None]).ravel(), nodes[-1:]]
-    )
+    # the fine grid and its interpolation matrix depend on the nodes alone: evaluated
+    # once, as constants of a jitted caller, when the nodes are concrete (they are)
+    with jax.ensure_compile_time_eval():
+        nodes = jnp.asarray(nodes, dtype)
+        frac = jnp.arange(sub, dtype=dtype) / sub
+        fine = jnp.concatenate(
+            [(nodes[:-1, None] + frac[None] * (nodes[1:] - nodes[:-1])[:, None]).ravel(),
+             nodes[-1:]]
+        )  # fmt: skip
+        interp = _barycentric_matrix(nodes, fine)
     n_fine = fine.shape[0]
-    vf = jnp.asarray(_barycentric_matrix(nodes, fine)) @ flat  # (M, K)
-    nodes, fine = jnp.asarray(nodes), jnp.asarray(fine)
+    vf = interp @ flat  # (M, K)
     vf = vf.at[::sub].set(flat)  # exactly the node values at the nodes
     # bracketed: the sign change in the chosen cell whose ends are nearest zero
     win = pair[None] * sub + jnp.arange(sub + 1)[:, None]  # (sub + 1, K)

@@ -150,6 +150,11 @@ def transposed_kernels(params: Params) -> tuple[jax.Array, ...]:
     return tuple(jnp.swapaxes(layer["w"], 1, 2).copy() for layer in params["hidden"])
 
 
+def _normalised_origin(x_mean: jax.Array, x_scale: jax.Array, mask: jax.Array) -> jax.Array:
+    """``v(0)``, the normalised regressor of ``x = 0`` for one agent, shape (1, p)."""
+    return jnp.where(mask, -x_mean / x_scale, 0.0)[None]
+
+
 def origin_outputs(
     params: Params, x_mean: jax.Array, x_scale: jax.Array, mask: jax.Array, activation: str
 ) -> jax.Array:
@@ -158,8 +163,7 @@ def origin_outputs(
     batched GEMV, memory-bound), so a controller computes it once, not every step."""
 
     def one(p: Params, mu: jax.Array, sc: jax.Array, mk: jax.Array) -> jax.Array:
-        v0 = jnp.where(mk, (0.0 - mu) / sc, 0.0)[None]
-        return _z(p, v0, ACTIVATIONS[activation])
+        return _z(p, _normalised_origin(mu, sc, mk), ACTIVATIONS[activation])
 
     return jax.vmap(one)(params, x_mean, x_scale, mask)
 
@@ -207,7 +211,7 @@ def agent_fhat(
     (a controller's inference passes; parameter gradients then miss its part)."""
     act = ACTIVATIONS[activation]
     v = jnp.where(mask, (x - x_mean) / x_scale, 0.0)
-    v0 = jnp.where(mask, (jnp.zeros_like(x[:1]) - x_mean) / x_scale, 0.0)
+    v0 = _normalised_origin(x_mean, x_scale, mask)
     if z0 is None:
         z0 = _z(params_i, v0, act, kernels_t)
     diff = _z(params_i, v, act, kernels_t) - z0

@@ -328,8 +328,9 @@ class IDDOTTC(Controller):
         if form is not None and adaptation is None:
             from ...model._network import origin_outputs
 
+            mask = jnp.asarray(model.regressor_mask())
             self._z0 = origin_outputs(
-                model.params, model.x_mean, model.x_scale, form.leaves[4], model.activation
+                model.params, model.x_mean, model.x_scale, mask, model.activation
             )
 
     # ----------------------------------------------------------------- presets
@@ -411,22 +412,14 @@ class IDDOTTC(Controller):
         return chunked_map(chunk, n_agents, self.chunk_size, leaves, *args)
 
     def _arrays(self) -> tuple[jax.Array, ...]:
-        dt = self.dtype
-        return (
-            jnp.asarray(self._index),
-            jnp.asarray(self._mask),
-            jnp.asarray(self._support),
-            jnp.asarray(self._smask),
-            jnp.asarray(self._lo, dt),
-            jnp.asarray(self._hi, dt),
-        )
+        return self._index, self._mask, self._support, self._smask, self._lo, self._hi
 
     def initial_gain(self) -> jax.Array:
         """``B(0) = B(1) = ΛA ⊗ I_{m×n} + C`` (33), (35) as support blocks (N, S, m, n)."""
         return initial_gain(
-            jnp.asarray(self.c, self.dtype),
-            jnp.asarray(self._degrees, self.dtype),
-            jnp.asarray(self._smask),
+            self.c,
+            self._degrees,
+            self._smask,
             self.model.m,
             self.model.n,
         )
@@ -435,7 +428,7 @@ class IDDOTTC(Controller):
         dt = self.dtype
         ref = jnp.asarray(reference, dt)
         y0 = jnp.asarray(y0, dt)
-        support = jnp.asarray(self._support)
+        support = self._support
         u_star = _reference_input_jit(self, ref)
         n_agents, n = y0.shape
         m, s = self.model.m, support.shape[1]
@@ -574,7 +567,7 @@ class IDDOTTC(Controller):
         # III-D: freeze B_i while the last measured ‖e_i‖ < ε_i (k − 1 ≥ 2).
         e_norm_prev = jnp.linalg.norm(state.e_prev, axis=1)
         b_new, frozen = freeze_gain(
-            b_new, state.b_prev, e_norm_prev, jnp.asarray(self.eps, self.dtype), k >= 3
+            b_new, state.b_prev, e_norm_prev, self.eps, k >= 3
         )
         designing = k >= 2
         b = jnp.where(designing, b_new, self.initial_gain())

@@ -87,11 +87,11 @@ def jacobian_rows_at(
     """
     n_agents, n = alpha.shape
     pts = [x_star.lerp(x, alpha[:, j]) for j in range(n)]
-    eye = jnp.eye(n, dtype=alpha.dtype)
-    cots = [eye] if extra is None else [eye, eye]
     if extra is not None:
         pts += [extra] * n
-    cot = jnp.broadcast_to(jnp.concatenate(cots)[:, None, :], (len(pts), n_agents, n))
+    # point q pulls back the unit cotangent of row q mod n, in every agent
+    rows = jnp.tile(jnp.eye(n, dtype=alpha.dtype), (len(pts) // n, 1))
+    cot = jnp.broadcast_to(rows[:, None, :], (len(pts), n_agents, n))
     _, pull = jax.vjp(jax.vmap(fn), *Regressor.stack(pts))
     gy, gphi, gu = pull(cot)  # (points, N, ·): point q's row j(q) of every agent
     gphi = jnp.where(mask[None, :, :, None], gphi, 0.0)
