@@ -142,7 +142,7 @@ def test_graph_topologies_build_user_plants_on_each_graph(tmp_path, jax_cache):
     cfg = write(tmp_path / "g.yaml", """
         steps: 20
         plant: {file: graph_plant.py}
-        reference: {kind: sine, options: {amplitude: 0.3, period: 20.0}}
+        reference: {kind: sine, options: {amplitude: 0.3, period: 20.0, phase_step: 1.5}}
         data: {steps: 300}
         model: {hidden: [8], epochs: 5}
         monitor: false
@@ -158,7 +158,9 @@ def test_graph_topologies_build_user_plants_on_each_graph(tmp_path, jax_cache):
     assert not res.failed and res.ran == 2
     rows = {r["topology"]: r for r in res.rows}
     assert set(rows) == {"ring", "complete"}
-    assert rows["ring"]["rmse_mean"] != rows["complete"]["rmse_mean"]
+    # the agents' references differ in phase, so the neighbours' mean (one neighbour on
+    # the ring, two on the complete graph) and with it the tracking error differ
+    assert abs(rows["ring"]["rmse_mean"] - rows["complete"]["rmse_mean"]) > 1e-4
 
 
 # ----------------------------------------------------------------- executors

@@ -350,10 +350,10 @@ class NaiveIDDOTTC:
         for i, a in enumerate(self.agents):
             s = a.support.size
             if ctrl.norm == "global":
-                row, scale = d_norm, (1.0 + ctrl.beta + e_norm) * d_norm
+                row, scale = d_norm, (1.0 + float(ctrl.beta) + e_norm) * d_norm
             else:
                 row = float(np.abs(diff[i, :s]).sum(axis=(0, 2)).max())
-                scale = (1.0 + ctrl.beta + np.linalg.norm(e_prev[a.support])) * row
+                scale = (1.0 + float(ctrl.beta) + np.linalg.norm(e_prev[a.support])) * row
             if row > tiny:
                 g_check[i, :s] = diff[i, :s] / max(scale, tiny)
 
@@ -374,11 +374,11 @@ class NaiveIDDOTTC:
             x = self._regressor(a, y_fb, u_pred)
             sb, fu = self._split(a, a.net.jacobian(x_star + 0.5 * (x - x_star)))
             uu, sv, vt = np.linalg.svd(fu, full_matrices=False)
-            lam = ctrl.rcond * sv[0]
+            lam = float(ctrl.rcond) * sv[0]
             pinv = vt.T @ np.diag(sv / (sv * sv + lam * lam + tiny)) @ uu.T
             b_i = np.einsum("mn,snl->sml", pinv, g_check[i, :s] - sb)
             cond[i] = sv[0] / sv[-1] if sv[-1] > 0 else np.inf
-            ill[i] = designing and sv[-1] <= np.sqrt(ctrl.rcond) * sv[0]
+            ill[i] = designing and sv[-1] <= np.sqrt(float(ctrl.rcond)) * sv[0]
             fr = k >= 3 and np.linalg.norm(e_prev[i]) < a.eps
             if fr:
                 b_i = b_prev[i, :s]

@@ -97,7 +97,7 @@ def control_quality(
                     rep = theorem2_monitor(
                         plant,
                         traj,
-                        beta=ctrl.beta,
+                        beta=float(ctrl.beta),
                         norm=ctrl.norm,  # type: ignore[attr-defined]
                     )
                     cell["theorem2_fraction"] = rep.fraction

@@ -23,8 +23,68 @@ from .graph import Graph
 
 __all__ = ["Plant"]
 
-StepFn = Callable[[jax.Array, jax.Array], jax.Array]
+StepFn = Callable[..., jax.Array]
 AgentFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
+
+
+class _StepFromLocal:
+    """``step(Y, U[, params])`` of a batched local map: gathers φ, then calls ``fn``.
+
+    Equal for equal ``fn`` and graph, so two plants built from one local map share
+    compiled code (a closure would be a new function, and a new program, each time).
+    """
+
+    def __init__(self, fn: Callable[..., jax.Array], graph: Graph) -> None:
+        self.fn, self.graph = fn, graph
+
+    def __call__(self, Y: jax.Array, U: jax.Array, *params: Any) -> jax.Array:
+        phi = _local.gather_neighbours(
+            jnp.asarray(self.graph.neighbour_index), jnp.asarray(self.graph.neighbour_mask), Y
+        )
+        return self.fn(Y, phi, U, *params)
+
+    def __eq__(self, other: object) -> bool:
+        return (
+            isinstance(other, _StepFromLocal) and self.fn == other.fn and self.graph == other.graph
+        )
+
+    def __hash__(self) -> int:
+        return hash((_StepFromLocal, self.fn, self.graph))
+
+
+class _LocalFromStep:
+    """Local form of a whole-system step: agent i's row of ``step`` evaluated on a
+    system whose only non-zero outputs are agent i's and its neighbours'.
+
+    O(N²) work; used only for user plants given as a whole-system step (the Theorem 2
+    monitor and the oracle need agent-wise mean-value points). Equal for equal
+    ``step``, graph and sizes (see :class:`_StepFromLocal`).
+    """
+
+    def __init__(self, step: Callable[..., jax.Array], graph: Graph, n: int, m: int) -> None:
+        self.step, self.graph, self.n, self.m = step, graph, n, m
+
+    def __call__(self, y: jax.Array, phi: jax.Array, u: jax.Array, *params: Any) -> jax.Array:
+        N, n, m = self.graph.n_agents, self.n, self.m
+        index = jnp.asarray(self.graph.neighbour_index)
+        mask = jnp.asarray(self.graph.neighbour_mask)
+
+        def one(i: jax.Array, yi: jax.Array, ph: jax.Array, ui: jax.Array) -> jax.Array:
+            Y = jnp.zeros((N, n), yi.dtype)
+            Y = Y.at[index[i]].add(jnp.where(mask[i][:, None], ph, 0.0))
+            Y = Y.at[i].set(yi)
+            U = jnp.zeros((N, m), yi.dtype).at[i].set(ui)
+            return self.step(Y, U, *params)[i]
+
+        return jax.vmap(one)(jnp.arange(N), y, phi, u)
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, _LocalFromStep) and (
+            self.step, self.graph, self.n, self.m) == (other.step, other.graph, other.n, other.m
+        )  # fmt: skip
+
+    def __hash__(self) -> int:
+        return hash((_LocalFromStep, self.step, self.graph, self.n, self.m))
 
 
 def _box(bounds: Any, dim: int, name: str, n_agents: int) -> tuple[np.ndarray, np.ndarray]:
@@ -75,8 +135,9 @@ class Plant:
         Output and input dimension per agent, ``m <= n``.
     step : callable
         ``step(Y, U) -> Y_next`` with shapes (N, n), (N, m) -> (N, n), written with
-        ``jax.numpy``. Row i may depend only on ``Y[i]``, ``Y[N_i]`` and ``U[i]``.
-        ``U`` is already saturated to ``D_u`` when ``step`` sees it.
+        ``jax.numpy`` (``step(Y, U, params)`` when ``params`` is given). Row i may
+        depend only on ``Y[i]``, ``Y[N_i]`` and ``U[i]``. ``U`` is already saturated
+        to ``D_u`` when ``step`` sees it.
     u_bounds : (lower, upper)
         The input box ``D_u`` (scalars, (m,) or (N, m)); must contain 0.
     y0 : array_like, optional
@@ -90,6 +151,14 @@ class Plant:
     check : bool, default True
         Check shapes, ``f(0, 0, 0) = 0``, ``m <= n`` and (for small N) that row i
         depends only on agent i's regressor.
+    params : pytree of arrays, optional
+        The plant's parameters, passed to ``step`` as its third argument. A Plant is
+        a JAX pytree whose leaves are ``params``, the boxes, ``y0`` and
+        ``noise_std``; its static part is the step function, the graph, the sizes
+        and whether there is noise. Plants that differ only in leaf values (another
+        parameter draw, noise level or box) therefore share compiled code, in
+        :func:`iddc.simulate` and everywhere else; parameters baked into a new
+        closure each time make a new program each time.
 
     Examples
     --------
@@ -115,6 +184,7 @@ class Plant:
         noise_std: Any = 0.0,
         name: str = "plant",
         check: bool = True,
+        params: Any = None,
         _local_fn: _local.LocalFn | None = None,
     ) -> None:
         _check_graph(graph)
@@ -151,13 +221,58 @@ class Plant:
                 f"{noise_std!r}"
             )
         self.noise_std = noise.copy()
-        self._step_raw = step
-        self._index = jnp.asarray(graph.neighbour_index)
-        self._mask = jnp.asarray(graph.neighbour_mask)
-        self._local_fn = _local_fn if _local_fn is not None else self._local_from_step(step)
-        self._jit_step = jax.jit(self._step)
+        self.params = params
+        self._step_fn = step
+        self._local_impl = (
+            _local_fn if _local_fn is not None else _LocalFromStep(step, graph, self.n, self.m)
+        )
+        self._noisy = bool(np.any(self.noise_std))
         if check:
             self._check()
+
+    # ------------------------------------------------------------------ pytree
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        jax.tree_util.register_pytree_node(cls, cls.tree_flatten, cls.tree_unflatten)
+
+    _LEAVES = ("params", "u_lower", "u_upper", "y_lower", "y_upper", "y0", "noise_std")
+    _STATIC = ("graph", "n", "m", "_step_fn", "_local_impl", "_noisy", "_label")
+
+    @property
+    def _label(self) -> Any:
+        return _Label(self.name)
+
+    def tree_flatten(self) -> tuple[tuple[Any, ...], tuple[Any, ...]]:
+        """Leaves: parameters, boxes, y0, noise level; static: what makes the program."""
+        return tuple(getattr(self, k) for k in self._LEAVES), (
+            type(self), *(getattr(self, k) for k in self._STATIC)
+        )
+
+    @classmethod
+    def tree_unflatten(cls, aux: tuple[Any, ...], leaves: tuple[Any, ...]) -> Plant:
+        kind, *static = aux
+        obj = object.__new__(kind)
+        for k, v in zip(cls._LEAVES, leaves, strict=True):
+            setattr(obj, k, v)
+        *fields, label = static
+        for k, v in zip(cls._STATIC[:-1], fields, strict=True):
+            setattr(obj, k, v)
+        obj.name = label.text
+        return obj
+
+    def _step_raw(self, Y: jax.Array, U: jax.Array) -> jax.Array:
+        """The user's step, without saturation."""
+        if self.params is None:
+            return self._step_fn(Y, U)
+        return self._step_fn(Y, U, self.params)
+
+    @property
+    def _index(self) -> jax.Array:
+        return jnp.asarray(self.graph.neighbour_index)
+
+    @property
+    def _mask(self) -> jax.Array:
+        return jnp.asarray(self.graph.neighbour_mask)
 
     # ------------------------------------------------------------ constructors
     @classmethod
@@ -195,18 +310,15 @@ class Plant:
         """Build from a batched row-separable local map ``fn(y, φ, u)``.
 
         Shapes (N, n), (N, d_max, n), (N, m) -> (N, n); padding rows of ``φ`` are
-        zero. This form scales to any N (used by the benchmark suite).
+        zero. This form scales to any N (used by the benchmark suite). With
+        ``params=`` (a pytree of arrays) the map is called as ``fn(y, φ, u, params)``;
+        plants built from one module-level ``fn`` with other ``params`` share
+        compiled code.
         """
         _check_graph(graph)
         if not callable(fn):
             raise PlantError(f"from_local needs a callable fn(y, phi, u); got {fn!r}")
-        index = jnp.asarray(graph.neighbour_index)
-        mask = jnp.asarray(graph.neighbour_mask)
-
-        def step(Y: jax.Array, U: jax.Array) -> jax.Array:
-            return fn(Y, _local.gather_neighbours(index, mask, Y), U)
-
-        return cls(graph, n, m, step, _local_fn=fn, **kwargs)
+        return cls(graph, n, m, _StepFromLocal(fn, graph), _local_fn=fn, **kwargs)
 
     # --------------------------------------------------------------- dynamics
     @property
@@ -215,7 +327,9 @@ class Plant:
 
     def local(self, y: jax.Array, phi: jax.Array, u: jax.Array) -> jax.Array:
         """The row-separable local map ``f(y, φ, u)`` (no saturation)."""
-        return self._local_fn(y, phi, u)
+        if self.params is None:
+            return self._local_impl(y, phi, u)
+        return self._local_impl(y, phi, u, self.params)
 
     def saturate(self, U: jax.Array) -> jax.Array:
         """Clip inputs to ``D_u``."""
@@ -233,13 +347,13 @@ class Plant:
                 f"Plant.step expects Y of shape {(self.n_agents, self.n)} and U of shape "
                 f"{(self.n_agents, self.m)}; got {Y.shape} and {U.shape}"
             )
-        return self._jit_step(Y, U)
+        return _jit_step(self, Y, U)
 
     def measure(self, Y: jax.Array, key: jax.Array) -> jax.Array:
         """``Y`` plus the seeded measurement noise (identity when ``noise_std`` is 0)."""
-        if not np.any(self.noise_std):
+        if not self._noisy:
             return Y
-        return Y + jnp.asarray(self.noise_std, Y.dtype) * jax.random.normal(key, Y.shape, Y.dtype)
+        return _jit_measure(self, Y, key)
 
     def rollout(self, U: Any, *, y0: Any = None) -> jax.Array:
         """Noise-free outputs under an input sequence U (T, N, m); returns (T + 1, N, n)."""
@@ -249,13 +363,7 @@ class Plant:
                 f"rollout expects U of shape (T, {self.n_agents}, {self.m}); got {U.shape}"
             )
         y_init = jnp.asarray(self.y0 if y0 is None else self._initial(y0), U.dtype)
-
-        def body(Y: jax.Array, u: jax.Array) -> tuple[jax.Array, jax.Array]:
-            Yn = self._step(Y, u)
-            return Yn, Yn
-
-        _, Ys = jax.lax.scan(body, y_init, U)
-        return jnp.concatenate([y_init[None], Ys], axis=0)
+        return _jit_rollout(self, y_init, U)
 
     def neighbours_of(self, Y: jax.Array) -> jax.Array:
         """``φ`` for every agent, (N, d_max, n), zero-padded."""
@@ -265,7 +373,7 @@ class Plant:
         """True Jacobian blocks ``F_{i,y}, F_{i,φ}, F_{i,u}`` at (Y, U) (no saturation)."""
         Y = jnp.asarray(Y)
         U = jnp.asarray(U, Y.dtype)
-        return _local.jacobian_blocks(self._local_fn, Y, self.neighbours_of(Y), U, self._mask)
+        return _local.jacobian_blocks(self.local, Y, self.neighbours_of(Y), U, self._mask)
 
     # ---------------------------------------------------------------- helpers
     def _initial(self, y0: Any) -> np.ndarray:
@@ -281,34 +389,12 @@ class Plant:
             raise ShapeError(f"y0 must be finite; got {arr.tolist()}")
         return arr
 
-    def _local_from_step(self, step: StepFn) -> _local.LocalFn:
-        """Local form of a whole-system step: agent i's row of ``step`` evaluated on a
-        system whose only non-zero outputs are agent i's and its neighbours'.
-
-        O(N²) work; used only for user plants given as a whole-system step (the
-        Theorem 2 monitor and the oracle need agent-wise mean-value points).
-        """
-        N, n = self.graph.n_agents, self.n
-        index, mask = self._index, self._mask
-
-        def one(i: jax.Array, y: jax.Array, phi: jax.Array, u: jax.Array) -> jax.Array:
-            Y = jnp.zeros((N, n), y.dtype)
-            Y = Y.at[index[i]].add(jnp.where(mask[i][:, None], phi, 0.0))
-            Y = Y.at[i].set(y)
-            U = jnp.zeros((N, self.m), y.dtype).at[i].set(u)
-            return step(Y, U)[i]
-
-        def local(y: jax.Array, phi: jax.Array, u: jax.Array) -> jax.Array:
-            return jax.vmap(one)(jnp.arange(N), y, phi, u)
-
-        return local
-
     def _check(self) -> None:
         N, n, m = self.n_agents, self.n, self.m
         Y0 = jnp.zeros((N, n))
         U0 = jnp.zeros((N, m))
         try:
-            out = jax.jit(self._step_raw)(Y0, U0)
+            out = _jit_raw(self, Y0, U0)
         except Exception as exc:  # the user's function failed on the simplest call
             raise PlantError(
                 f"plant '{self.name}': step(zeros({N}, {n}), zeros({N}, {m})) raised "
@@ -332,7 +418,7 @@ class Plant:
         rng = np.random.default_rng(0)
         Y = jnp.asarray(rng.uniform(self.y_lower, self.y_upper) * 0.5)
         U = jnp.asarray(rng.uniform(self.u_lower, self.u_upper) * 0.5)
-        J = np.asarray(jax.jit(jax.jacfwd(self._step_raw))(Y, U))  # (N, n, N, n)
+        J = np.asarray(_jit_jacobian(self, Y, U))  # (N, n, N, n)
         allowed = self.graph.adjacency.astype(bool) | np.eye(self.n_agents, dtype=bool)
         leak = np.abs(J).max(axis=(1, 3)) * ~allowed
         if np.any(leak > 1e-9):
@@ -347,3 +433,53 @@ class Plant:
             f"Plant(name={self.name!r}, n_agents={self.n_agents}, n={self.n}, m={self.m}, "
             f"graph={self.graph!r})"
         )
+
+
+class _Label:
+    """A plant's name in its pytree structure: every label compares equal, so plants
+    that differ only in name share compiled code."""
+
+    __slots__ = ("text",)
+
+    def __init__(self, text: str) -> None:
+        self.text = text
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, _Label)
+
+    def __hash__(self) -> int:
+        return 0
+
+
+jax.tree_util.register_pytree_node(Plant, Plant.tree_flatten, Plant.tree_unflatten)
+
+
+@jax.jit
+def _jit_step(plant: Plant, Y: jax.Array, U: jax.Array) -> jax.Array:
+    return plant._step(Y, U)
+
+
+@jax.jit
+def _jit_raw(plant: Plant, Y: jax.Array, U: jax.Array) -> jax.Array:
+    return plant._step_raw(Y, U)
+
+
+@jax.jit
+def _jit_jacobian(plant: Plant, Y: jax.Array, U: jax.Array) -> jax.Array:
+    return jax.jacfwd(plant._step_raw)(Y, U)
+
+
+@jax.jit
+def _jit_rollout(plant: Plant, y_init: jax.Array, U: jax.Array) -> jax.Array:
+    def body(Y: jax.Array, u: jax.Array) -> tuple[jax.Array, jax.Array]:
+        Yn = plant._step(Y, u)
+        return Yn, Yn
+
+    _, Ys = jax.lax.scan(body, y_init, U)
+    return jnp.concatenate([y_init[None], Ys], axis=0)
+
+
+@jax.jit
+def _jit_measure(plant: Plant, Y: jax.Array, key: jax.Array) -> jax.Array:
+    noise = jax.random.normal(key, Y.shape, Y.dtype)
+    return Y + jnp.asarray(plant.noise_std, Y.dtype) * noise

@@ -28,6 +28,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from typing import Any
 
+import jax.numpy as jnp
 import numpy as np
 
 from ._errors import ParameterError
@@ -55,15 +56,20 @@ def changed_plant(plant: Any, factor: float) -> Any:
     """The plant with its input effect scaled: ``f(y,φ,0) + factor (f(y,φ,u) − f(y,φ,0))``."""
     from .plant import Plant
 
-    def local(y: Any, phi: Any, u: Any) -> Any:
-        free = plant.local(y, phi, 0.0 * u)
-        return free + factor * (plant.local(y, phi, u) - free)
-
     return Plant.from_local(
-        plant.graph, local, n=plant.n, m=plant.m, u_bounds=(plant.u_lower, plant.u_upper),
-        y_bounds=(plant.y_lower, plant.y_upper), noise_std=plant.noise_std,
-        name=f"{plant.name}*{factor:g}u", check=False,
+        plant.graph, _scaled_input_effect, n=plant.n, m=plant.m,
+        u_bounds=(plant.u_lower, plant.u_upper), y_bounds=(plant.y_lower, plant.y_upper),
+        noise_std=plant.noise_std, name=f"{plant.name}*{factor:g}u", check=False,
+        params=(plant, jnp.asarray(float(factor))),  # weakly typed, as a Python float
     )  # fmt: skip
+
+
+def _scaled_input_effect(y: Any, phi: Any, u: Any, params: Any) -> Any:
+    """``f(y,φ,0) + factor (f(y,φ,u) − f(y,φ,0))`` with ``params = (plant, factor)``: a
+    module-level map, so changed plants of one shape share compiled code."""
+    plant, factor = params
+    free = plant.local(y, phi, 0.0 * u)
+    return free + factor * (plant.local(y, phi, u) - free)
 
 
 def _reference(kind: str, name: str, steps: int, opts: dict[str, Any]) -> np.ndarray:

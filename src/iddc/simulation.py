@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _rollout
 from ._errors import ModelError, ParameterError, ShapeError, Status
 from .control._base import Controller, Observation
 from .plant import Plant
@@ -26,9 +27,36 @@ MeasurementFault = Callable[[int, np.ndarray], Any]
 
 @eqx.filter_jit
 def _controller_step(
-    controller: Controller, state: Any, obs: Observation
+    controller: Controller, state: Any, obs: Observation, trips: jax.Array
 ) -> tuple[jax.Array, Any, dict[str, jax.Array]]:
-    u, state = controller.step(state, obs)
+    """One controller step, compiled inside a while loop of ``trips`` (= 1) trips.
+
+    The compiled loop runs the step as a scan body; XLA's CPU backend gives a
+    program's top level other (multi-threaded) kernels than a loop body, which round
+    differently. Compiled in the same context, the step-by-step loop and the scan
+    give the same numbers bitwise.
+    """
+    # a state that changes dtype (float32 measurements into a float64 model) is widened
+    # to its fixed point first (exact), since a loop carry keeps its types
+    for _ in range(4):
+        u0, s0 = jax.eval_shape(controller.step, state, obs)
+        wider = jax.tree_util.tree_map(
+            lambda a, b: a.astype(jnp.promote_types(a.dtype, b.dtype)), state, s0
+        )
+        if all(a.dtype == b.dtype for a, b in zip(
+            jax.tree_util.tree_leaves(state), jax.tree_util.tree_leaves(wider), strict=True
+        )):  # fmt: skip
+            break
+        state = wider
+    u0 = jnp.zeros(u0.shape, u0.dtype)
+
+    def body(carry: tuple[jax.Array, Any, jax.Array]) -> tuple[jax.Array, Any, jax.Array]:
+        i, st, _ = carry
+        u, st = controller.step(st, obs)
+        return i + 1, st, u
+
+    init = (jnp.zeros_like(trips), state, u0)
+    _, state, u = jax.lax.while_loop(lambda c: c[0] < trips, body, init)
     return u, state, controller.diagnostics(state)
 
 
@@ -141,6 +169,7 @@ def simulate(
     measurement_fault: MeasurementFault | None = None,
     plant_change: tuple[int, Plant] | None = None,
     progress: bool = False,
+    compiled: bool | None = None,
 ) -> Trajectory:
     """Run ``controller`` on ``plant`` for ``steps`` steps against ``reference``.
 
@@ -185,6 +214,14 @@ def simulate(
         the first plant's.
     progress : bool
         Show a progress bar.
+    compiled : bool, optional
+        Run the loop as compiled chunks of ``lax.scan`` (:mod:`iddc._rollout`: no
+        host round trip per step, one program per plant and controller structure)
+        or step by step in Python. Default (None): compiled whenever the plant is a
+        JAX function (its class keeps ``Plant.step``/``Plant.measure`` and its step
+        makes no host callback) and there is no ``measurement_fault`` hook; both give
+        the same trajectories (bitwise on CPU in float64). ``True`` where that is not
+        possible is a ParameterError.
 
     Returns
     -------
@@ -219,14 +256,39 @@ def simulate(
             max(np.abs(plant.y_lower).max(), np.abs(plant.y_upper).max())
         )
     Y = np.asarray(plant.y0 if y0 is None else plant._initial(y0), float)
-    dtype = getattr(controller, "dtype", jnp.float32)
+    dtype = _rollout.working_dtype(controller)
     keys = jax.random.split(jax.random.key(int(seed)), steps + 1)
+    possible = measurement_fault is None and all(
+        _rollout.can_compile(p, dtype) for p in {id(plant): plant, id(changed): changed}.values()
+    )
+    if compiled and not possible:
+        raise ParameterError(
+            "compiled=True needs a plant that is a JAX function (no overridden step/measure, "
+            "no host callback) and no measurement_fault hook; use compiled=None or False"
+        )
+    args = (plant, controller, ref, steps, Y, dtype, keys, change_at, changed, divergence_bound)
+    bar = _progress(progress, steps, controller.name)
+    try:
+        parts = _rollout.run(*args, bar) if possible and compiled is not False else None
+        if parts is None:
+            parts = _run_loop(*args, measurement_fault, bar)
+    finally:
+        if bar is not None:
+            bar[0].stop()
+    return _trajectory(plant, controller, ref, seed, steps, *parts)
 
+
+def _run_loop(
+    plant: Plant, controller: Controller, ref: np.ndarray, steps: int, Y: np.ndarray,
+    dtype: Any, keys: jax.Array, change_at: int, changed: Plant, divergence_bound: float,
+    measurement_fault: MeasurementFault | None, bar: Any,
+) -> tuple[Any, ...]:  # fmt: skip
+    """The loop step by step in Python: for plants that are not JAX functions (a
+    subclass whose step or sensor is Python code, a host callback) and fault hooks."""
     Ys, Yms, Us, helds, diags = [Y], [], [], [], []
     status, message = Status.SUCCESS, Status.SUCCESS.message
     last_valid = Y.copy()  # the preset initial output stands in for a lost y(0)
     state = None
-    bar = _progress(progress, steps, controller.name)
     for k in range(steps + 1):
         try:
             y_meas = _measure(plant, Y, keys[k], dtype, k, measurement_fault)
@@ -247,9 +309,11 @@ def simulate(
         if k == steps:
             break
         if state is None:
-            state = controller.init(jnp.asarray(ref, dtype), jnp.asarray(y_meas, dtype))
+            state = _rollout.init_controller(
+                controller, jnp.asarray(ref, dtype), jnp.asarray(y_meas, dtype)
+            )
         obs = Observation(jnp.asarray(k, jnp.int32), jnp.asarray(y_meas, dtype), jnp.asarray(valid))
-        u, state, diag = _controller_step(controller, state, obs)
+        u, state, diag = _controller_step(controller, state, obs, jnp.asarray(1, jnp.int32))
         u = np.asarray(u, float)
         if not np.all(np.isfinite(u)):
             status, message = (
@@ -271,7 +335,7 @@ def simulate(
             break
         u_applied = np.clip(u, plant.u_lower, plant.u_upper)
         Us.append(u_applied)
-        diags.append(_with_saturation(diag, u, u_applied, plant))
+        diags.append(_rollout.with_saturation(diag, u, u_applied, plant))
         Ys.append(Y_next)
         Y = Y_next
         if bar is not None:
@@ -292,8 +356,6 @@ def simulate(
                 f"{divergence_bound:.3g})"
             )
             break
-    if bar is not None:
-        bar[0].stop()
     T = len(Us)
     Ys = Ys[: T + 1]
     Yms = Yms[: T + 1]
@@ -306,36 +368,28 @@ def simulate(
     diagnostics = (
         {key: np.stack([np.asarray(d[key]) for d in diags]) for key in diags[0]} if diags else {}
     )
+    U = np.stack(Us) if Us else np.zeros((0, plant.n_agents, plant.m))
+    return np.stack(Ys), np.stack(Yms), U, np.stack(helds[: T + 1]), diagnostics, status, message
+
+
+def _trajectory(
+    plant: Plant, controller: Controller, ref: np.ndarray, seed: int, steps: int,
+    Ys: np.ndarray, Yms: np.ndarray, U: np.ndarray, held: np.ndarray,
+    diagnostics: dict[str, np.ndarray], status: Status, message: str,
+) -> Trajectory:  # fmt: skip
     return Trajectory(
         controller=controller.name,
         plant=plant.name,
-        Y=np.stack(Ys),
-        Y_measured=np.stack(Yms),
-        U=np.stack(Us) if Us else np.zeros((0, plant.n_agents, plant.m)),
+        Y=Ys,
+        Y_measured=Yms,
+        U=U,
         reference=ref,
         diagnostics=diagnostics,
-        held=np.stack(helds[: T + 1]),
+        held=held,
         status=status,
         message=message,
         info={"seed": int(seed), "steps_requested": steps},
     )
-
-
-def _with_saturation(
-    diag: dict[str, Any], u: np.ndarray, u_applied: np.ndarray, plant: Plant
-) -> dict[str, Any]:
-    """The controller's diagnostics with ``saturated`` (N,) always present: an input the
-    runner had to clip counts as saturated, and a controller that records no flag of its
-    own gets one from the applied input (a component on a bound of D_u)."""
-    out = dict(diag)
-    clipped = np.any(u != u_applied, axis=1)
-    if "saturated" in out:
-        out["saturated"] = np.asarray(out["saturated"], bool) | clipped
-    else:
-        tol = 1e-6 * (plant.u_upper - plant.u_lower)
-        on_bound = (u_applied <= plant.u_lower + tol) | (u_applied >= plant.u_upper - tol)
-        out["saturated"] = np.any(on_bound, axis=1) | clipped
-    return out
 
 
 def _progress(enabled: bool, total: int, label: str) -> Any:

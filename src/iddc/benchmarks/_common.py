@@ -80,13 +80,20 @@ def degrees_of(in_degrees: np.ndarray) -> np.ndarray:
 
 def suite_plant(
     info: BenchmarkInfo, graph: Any, local: Any, *, u_max: float, y_max: float,
-    noise_std: float,
+    noise_std: float, params: dict[str, Any],
 ) -> Any:  # fmt: skip
-    """The suite's :class:`~iddc.Plant`: ``local`` on ``graph`` with the symmetric boxes
-    ``D_u = [-u_max, u_max]``, ``D_y = [-y_max, y_max]`` and ``info``'s n, m and name."""
+    """The suite's :class:`~iddc.Plant`: ``local(y, φ, u, params)`` on ``graph`` with the
+    symmetric boxes ``D_u = [-u_max, u_max]``, ``D_y = [-y_max, y_max]`` and ``info``'s
+    n, m and name.
+
+    ``local`` is a module-level function and the numbers are in ``params`` (leaves of
+    the plant), so every instance of a benchmark (another seed, noise level or
+    parameter) shares compiled code with the others of its shapes.
+    """
     from ..plant import Plant
 
+    params = jax.tree_util.tree_map(lambda v: np.asarray(v, dtype=float), params)
     return Plant.from_local(
         graph, local, n=info.n, m=info.m, u_bounds=(-u_max, u_max), y_bounds=(-y_max, y_max),
-        noise_std=noise_std, name=info.name,
+        noise_std=noise_std, name=info.name, params=params,
     )  # fmt: skip

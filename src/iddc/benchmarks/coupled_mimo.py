@@ -69,6 +69,27 @@ INFO = BenchmarkInfo(
 )
 
 
+@jax.jit  # one compiled computation instead of many eager ops
+def _local(y: jax.Array, phi: jax.Array, u: jax.Array, prm: dict) -> jax.Array:
+    th1, th2, g1, g2, b, d = as_dtype(y, *(prm[k] for k in _NAMES))
+    y1, y2 = y[:, 0], y[:, 1]
+    u1, u2 = u[:, 0], u[:, 1]
+    h = jnp.tanh(neighbour_mean(phi, d))
+    f1 = (
+        th1 * y1**2 / (1 + 2 * y1**2 + y2**2)
+        + 0.7 * jnp.sin(y1) * jnp.cos(y1)
+        + 0.09 * u1**2
+        + g1 * u1
+        + 0.5 * u2
+        + b * h[:, 0]
+    )
+    f2 = th2 * y2**2 / (1 + 2 * y2**2 + y1**2) + 0.5 * u1 + g2 * u2 + b * h[:, 1]
+    return jnp.stack([f1, f2], axis=1)
+
+
+_NAMES = ("theta1", "theta2", "g1", "g2", "b", "degrees")
+
+
 def make(*, noise_std: float = 0.0) -> Plant:
     """The ``coupled_mimo`` plant.
 
@@ -95,26 +116,12 @@ def make(*, noise_std: float = 0.0) -> Plant:
     [[0.0, 0.0], [0.0, 0.0], [0.0, 0.0]]
     """
     graph = Graph.ring_with_chords(3, [(0, 1)])
-    deg = degrees_of(graph.in_degrees)
 
-    @jax.jit  # one compiled computation instead of many eager ops
-    def local(y: jax.Array, phi: jax.Array, u: jax.Array) -> jax.Array:
-        th1, th2, g1, g2, b, d = as_dtype(y, THETA1, THETA2, G1, G2, B, deg)
-        y1, y2 = y[:, 0], y[:, 1]
-        u1, u2 = u[:, 0], u[:, 1]
-        h = jnp.tanh(neighbour_mean(phi, d))
-        f1 = (
-            th1 * y1**2 / (1 + 2 * y1**2 + y2**2)
-            + 0.7 * jnp.sin(y1) * jnp.cos(y1)
-            + 0.09 * u1**2
-            + g1 * u1
-            + 0.5 * u2
-            + b * h[:, 0]
-        )
-        f2 = th2 * y2**2 / (1 + 2 * y2**2 + y1**2) + 0.5 * u1 + g2 * u2 + b * h[:, 1]
-        return jnp.stack([f1, f2], axis=1)
-
-    return suite_plant(INFO, graph, local, u_max=U_MAX, y_max=Y_MAX, noise_std=noise_std)
+    values = (THETA1, THETA2, G1, G2, B, degrees_of(graph.in_degrees))
+    prm = dict(zip(_NAMES, values, strict=True))
+    return suite_plant(
+        INFO, graph, _local, u_max=U_MAX, y_max=Y_MAX, noise_std=noise_std, params=prm
+    )
 
 
 def default_reference(steps: int, *, noise_std: float = 0.0) -> np.ndarray:

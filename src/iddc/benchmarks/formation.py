@@ -72,6 +72,15 @@ INFO = BenchmarkInfo(
 )
 
 
+
+@jax.jit  # one compiled computation instead of many eager ops
+def _local(y: jax.Array, phi: jax.Array, u: jax.Array, prm: dict) -> jax.Array:
+    k, d = as_dtype(y, prm["gain"], prm["degrees"])
+    v = jnp.einsum("irc,ic->ir", k, jnp.tanh(u))
+    pull = jnp.tanh(neighbour_mean(phi, d) - y)
+    return y + T_S * (v - LEAK * y + KAPPA * pull)
+
+
 def make(*, noise_std: float = 0.0) -> Plant:
     """The ``formation`` plant.
 
@@ -97,21 +106,14 @@ def make(*, noise_std: float = 0.0) -> Plant:
     0.0
     """
     graph = Graph.ring_with_chords(6, [(0, 3), (2, 5), (4, 1)])
-    deg = degrees_of(graph.in_degrees)
     rot = np.stack(
         [np.stack([np.cos(THETA), -np.sin(THETA)], 1), np.stack([np.sin(THETA), np.cos(THETA)], 1)],
         axis=1,
     )  # (N, 2, 2), rot[i] = R(θ_i)
-    gain = V_MAX[:, None, None] * rot
-
-    @jax.jit  # one compiled computation instead of many eager ops
-    def local(y: jax.Array, phi: jax.Array, u: jax.Array) -> jax.Array:
-        k, d = as_dtype(y, gain, deg)
-        v = jnp.einsum("irc,ic->ir", k, jnp.tanh(u))
-        pull = jnp.tanh(neighbour_mean(phi, d) - y)
-        return y + T_S * (v - LEAK * y + KAPPA * pull)
-
-    return suite_plant(INFO, graph, local, u_max=U_MAX, y_max=Y_MAX, noise_std=noise_std)
+    prm = {"gain": V_MAX[:, None, None] * rot, "degrees": degrees_of(graph.in_degrees)}
+    return suite_plant(
+        INFO, graph, _local, u_max=U_MAX, y_max=Y_MAX, noise_std=noise_std, params=prm
+    )
 
 
 def default_reference(steps: int, *, noise_std: float = 0.0) -> np.ndarray:

@@ -66,6 +66,13 @@ def _y_max(gamma: float) -> float:
     return float(np.ceil(1.0 + 0.5 * B.max() + G.max() * (U_MAX**3 + U_MAX * gamma)))
 
 
+@jax.jit  # one compiled computation instead of many eager ops
+def _local(y: jax.Array, phi: jax.Array, u: jax.Array, prm: dict) -> jax.Array:
+    b, g, gamma, d = as_dtype(y, prm["b"], prm["g"], prm["gamma"], prm["degrees"])
+    h = neighbour_mean(phi, d)
+    return y / (1 + y**2) + b * h / (1 + h**2) + g * (u**3 + gamma * u)
+
+
 def make(*, noise_std: float = 0.0, gamma: float = 0.3) -> Plant:
     """The ``mfac_net_siso`` plant.
 
@@ -100,16 +107,12 @@ def make(*, noise_std: float = 0.0, gamma: float = 0.3) -> Plant:
         )
     gamma = float(gamma)
     graph = Graph.ring_with_chords(5, [(0, 2), (3, 0)])
-    deg = degrees_of(graph.in_degrees)
-    y_max = _y_max(gamma)
 
-    @jax.jit  # one compiled computation instead of many eager ops
-    def local(y: jax.Array, phi: jax.Array, u: jax.Array) -> jax.Array:
-        b, g, d = as_dtype(y, B[:, None], G[:, None], deg)
-        h = neighbour_mean(phi, d)
-        return y / (1 + y**2) + b * h / (1 + h**2) + g * (u**3 + gamma * u)
-
-    return suite_plant(INFO, graph, local, u_max=U_MAX, y_max=y_max, noise_std=noise_std)
+    prm = {"b": B[:, None], "g": G[:, None], "gamma": gamma,
+           "degrees": degrees_of(graph.in_degrees)}  # fmt: skip
+    return suite_plant(
+        INFO, graph, _local, u_max=U_MAX, y_max=_y_max(gamma), noise_std=noise_std, params=prm
+    )
 
 
 def default_reference(steps: int, *, noise_std: float = 0.0, gamma: float = 0.3) -> np.ndarray:

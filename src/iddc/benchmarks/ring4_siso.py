@@ -55,6 +55,13 @@ INFO = BenchmarkInfo(
 )
 
 
+@jax.jit  # one compiled computation instead of many eager ops
+def _local(y: jax.Array, phi: jax.Array, u: jax.Array, prm: dict) -> jax.Array:
+    a, b, g, d = as_dtype(y, prm["a"], prm["b"], prm["g"], prm["degrees"])
+    t = jnp.tanh(y)
+    return a * t + b * jnp.tanh(neighbour_mean(phi, d)) + g * (1 + 0.3 * t**2) * u
+
+
 def make(*, noise_std: float = 0.0) -> Plant:
     """The ``ring4_siso`` plant.
 
@@ -79,15 +86,12 @@ def make(*, noise_std: float = 0.0) -> Plant:
     (4, 1)
     """
     graph = Graph.ring_with_chords(4)
-    deg = degrees_of(graph.in_degrees)
 
-    @jax.jit  # one compiled computation instead of many eager ops
-    def local(y: jax.Array, phi: jax.Array, u: jax.Array) -> jax.Array:
-        a, b, g, d = as_dtype(y, A[:, None], B[:, None], G[:, None], deg)
-        t = jnp.tanh(y)
-        return a * t + b * jnp.tanh(neighbour_mean(phi, d)) + g * (1 + 0.3 * t**2) * u
-
-    return suite_plant(INFO, graph, local, u_max=U_MAX, y_max=Y_MAX, noise_std=noise_std)
+    prm = {"a": A[:, None], "b": B[:, None], "g": G[:, None],
+           "degrees": degrees_of(graph.in_degrees)}  # fmt: skip
+    return suite_plant(
+        INFO, graph, _local, u_max=U_MAX, y_max=Y_MAX, noise_std=noise_std, params=prm
+    )
 
 
 def default_reference(steps: int, *, noise_std: float = 0.0) -> np.ndarray:

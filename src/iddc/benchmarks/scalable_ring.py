@@ -94,6 +94,18 @@ def _parameters(n_agents: int, seed: int) -> dict[str, np.ndarray]:
     }
 
 
+@jax.jit  # one compiled computation instead of many eager ops
+def _local(y: jax.Array, phi: jax.Array, u: jax.Array, prm: dict) -> jax.Array:
+    names = ("a1", "a2", "s", "b", "g1", "g2", "w", "degrees")
+    a1, a2, s, b, g1, g2, w, d = as_dtype(y, *(prm[k] for k in names))
+    t1, t2 = jnp.tanh(y[:, 0]), jnp.tanh(y[:, 1])
+    h = jnp.tanh(neighbour_mean(phi, d))
+    v1, v2 = jnp.tanh(u[:, 0]), jnp.tanh(u[:, 1])
+    f1 = a1 * t1 + s * t2 + b * h[:, 0] + g1 * (1 + 0.2 * t1**2) * u[:, 0] + w * v2
+    f2 = a2 * t2 - s * t1 + b * h[:, 1] + g2 * (1 + 0.2 * t2**2) * u[:, 1] + w * v1
+    return jnp.stack([f1, f2], axis=1)
+
+
 def make(*, noise_std: float = 0.0, n_agents: int = 100, seed: int = 0) -> Plant:
     """The ``scalable_ring`` plant with ``n_agents`` agents.
 
@@ -125,21 +137,10 @@ def make(*, noise_std: float = 0.0, n_agents: int = 100, seed: int = 0) -> Plant
     seed = check_seed(seed)
     prm = _parameters(n_agents, seed)
     graph = Graph.circulant(n_agents, [1, 2, n_agents // 2])
-    deg = degrees_of(graph.in_degrees)
-    names = ("a1", "a2", "s", "b", "g1", "g2", "w")
-
-    @jax.jit  # one compiled computation instead of many eager ops
-    def local(y: jax.Array, phi: jax.Array, u: jax.Array) -> jax.Array:
-        a1, a2, s, b, g1, g2, w = as_dtype(y, *(prm[k] for k in names))
-        (d,) = as_dtype(y, deg)
-        t1, t2 = jnp.tanh(y[:, 0]), jnp.tanh(y[:, 1])
-        h = jnp.tanh(neighbour_mean(phi, d))
-        v1, v2 = jnp.tanh(u[:, 0]), jnp.tanh(u[:, 1])
-        f1 = a1 * t1 + s * t2 + b * h[:, 0] + g1 * (1 + 0.2 * t1**2) * u[:, 0] + w * v2
-        f2 = a2 * t2 - s * t1 + b * h[:, 1] + g2 * (1 + 0.2 * t2**2) * u[:, 1] + w * v1
-        return jnp.stack([f1, f2], axis=1)
-
-    return suite_plant(INFO, graph, local, u_max=U_MAX, y_max=Y_MAX, noise_std=noise_std)
+    prm = {**prm, "degrees": degrees_of(graph.in_degrees)}
+    return suite_plant(
+        INFO, graph, _local, u_max=U_MAX, y_max=Y_MAX, noise_std=noise_std, params=prm
+    )
 
 
 def default_reference(

@@ -88,6 +88,13 @@ def _dynamics(xp: ModuleType, y: Any, h: Any, u: Any, p: tuple[Any, ...]) -> Any
     return xp.stack([f1, f2], axis=1)
 
 
+@jax.jit  # one compiled computation instead of many eager ops
+def _local(y: jax.Array, phi: jax.Array, u: jax.Array, prm: dict) -> jax.Array:
+    p = as_dtype(y, *prm["dynamics"])
+    (d,) = as_dtype(y, prm["degrees"])
+    return _dynamics(jnp, y, neighbour_mean(phi, d), u[:, 0], p)
+
+
 def make(*, noise_std: float = 0.0) -> Plant:
     """The ``underactuated`` plant.
 
@@ -113,15 +120,11 @@ def make(*, noise_std: float = 0.0) -> Plant:
     ((2, 1), (4, 2))
     """
     graph = _graph()
-    deg = degrees_of(graph.in_degrees)
 
-    @jax.jit  # one compiled computation instead of many eager ops
-    def local(y: jax.Array, phi: jax.Array, u: jax.Array) -> jax.Array:
-        p = as_dtype(y, A, B, G, LAM, KAPPA, EPS, C)
-        (d,) = as_dtype(y, deg)
-        return _dynamics(jnp, y, neighbour_mean(phi, d), u[:, 0], p)
-
-    return suite_plant(INFO, graph, local, u_max=U_MAX, y_max=Y_MAX, noise_std=noise_std)
+    prm = {"dynamics": (A, B, G, LAM, KAPPA, EPS, C), "degrees": degrees_of(graph.in_degrees)}
+    return suite_plant(
+        INFO, graph, _local, u_max=U_MAX, y_max=Y_MAX, noise_std=noise_std, params=prm
+    )
 
 
 def default_reference(steps: int, *, noise_std: float = 0.0) -> np.ndarray:

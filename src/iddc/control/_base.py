@@ -26,7 +26,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-__all__ = ["Controller", "Observation"]
+__all__ = ["Controller", "Observation", "hyper"]
 
 
 class Observation(NamedTuple):
@@ -66,6 +66,17 @@ class Controller(eqx.Module):
     def diagnostics(self, state: Any) -> dict[str, jax.Array]:
         """Per-step series to record from the state after a step (default: none)."""
         return {}
+
+
+def hyper(value: float) -> jax.Array:
+    """A numeric hyper-parameter as a controller leaf: a weakly typed 0-d array.
+
+    Static fields are for what changes the program (sizes, modes, layouts). A value
+    such as β or a PID gain is a traced leaf instead, so controllers that differ only
+    in such values share compiled code (and can be vmapped over); weakly typed, so it
+    takes the dtype of the arrays it meets, exactly as a Python float would.
+    """
+    return jnp.asarray(float(value))
 
 
 def as_reference_array(reference: Any, dtype: Any) -> jax.Array:

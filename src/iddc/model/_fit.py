@@ -37,7 +37,7 @@ from .._errors import DataError, ParameterError
 from ..graph import Graph
 from . import _network
 from ._metrics import evaluate, to_json_ready
-from ._model import Model, dtype_name
+from ._model import FitRecord, Model, dtype_name
 
 __all__ = ["fit"]
 
@@ -456,9 +456,7 @@ def fit(
             "dtype": dname,
         },
     }
-    return model.replace(
-        validation_json=json.dumps(to_json_ready(metrics)), fit_info_json=json.dumps(info)
-    )
+    return model.replace(record=FitRecord(json.dumps(to_json_ready(metrics)), json.dumps(info)))
 
 
 def _jsonable_meta(meta: Any) -> dict[str, Any]:

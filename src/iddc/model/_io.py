@@ -47,8 +47,8 @@ def save(model: Model, path: str | Path) -> Path:
         "activation": model.activation,
         "dtype": model.dtype,
         "graph": model.graph.to_dict(),
-        "validation": json.loads(model.validation_json),
-        "fit_info": json.loads(model.fit_info_json),
+        "validation": json.loads(model.record.validation_json),
+        "fit_info": json.loads(model.record.fit_info_json),
     }
     arrays: dict[str, np.ndarray] = {
         f"params.{k}": np.asarray(v) for k, v in _network.flatten(model.params).items()
@@ -102,7 +102,7 @@ def _read(path: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
 
 def load(cls: type[Model], path: str | Path, *, graph: Graph | None = None) -> Model:
     """Rebuild a Model from a file written by :func:`save`."""
-    from ._model import _FrozenArray
+    from ._model import FitRecord, frozen
 
     path = Path(path)
     meta, arrays = _read(path)
@@ -169,9 +169,10 @@ def load(cls: type[Model], path: str | Path, *, graph: Graph | None = None) -> M
         hidden=hidden,
         activation=activation,
         dtype=dtype,
-        bounds=(_FrozenArray(arrays["u_lower"]), _FrozenArray(arrays["u_upper"])),
-        validation_json=json.dumps(meta.get("validation", {})),
-        fit_info_json=json.dumps(meta.get("fit_info", {})),
+        bounds=(frozen(arrays["u_lower"]), frozen(arrays["u_upper"])),
+        record=FitRecord(
+            json.dumps(meta.get("validation", {})), json.dumps(meta.get("fit_info", {}))
+        ),
     )
 
 

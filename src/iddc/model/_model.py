@@ -21,25 +21,36 @@ from . import _network
 __all__ = ["Model"]
 
 
-class _FrozenArray:
-    """A read-only numpy array that can sit in a static (hashable) Equinox field."""
+def frozen(value: Any) -> np.ndarray:
+    """A read-only float copy of ``value`` (the model's input box)."""
+    arr = np.array(value, dtype=float)
+    arr.setflags(write=False)
+    return arr
 
-    __slots__ = ("_key", "array")
 
-    def __init__(self, value: Any) -> None:
-        arr = np.array(value, dtype=float)
-        arr.setflags(write=False)
-        self.array = arr
-        self._key = (arr.shape, arr.tobytes())
+class FitRecord:
+    """What a fit reports (validation metrics, hyper-parameters), as two JSON texts.
+
+    It travels with a :class:`Model` but never enters a computation, so every
+    record compares and hashes equal: two models that differ only in their fit
+    report (and in array values) are the same program to JAX and share compiled
+    code. Read it through ``Model.validation`` and ``Model.fit_info``.
+    """
+
+    __slots__ = ("fit_info_json", "validation_json")
+
+    def __init__(self, validation_json: str = "{}", fit_info_json: str = "{}") -> None:
+        self.validation_json = str(validation_json)
+        self.fit_info_json = str(fit_info_json)
 
     def __eq__(self, other: object) -> bool:
-        return isinstance(other, _FrozenArray) and self._key == other._key
+        return isinstance(other, FitRecord)
 
     def __hash__(self) -> int:
-        return hash(self._key)
+        return 0
 
     def __repr__(self) -> str:
-        return f"FrozenArray(shape={self.array.shape})"
+        return "FitRecord(...)"
 
 
 def dtype_name(dtype: Any) -> str:
@@ -114,9 +125,8 @@ class Model(eqx.Module):
     hidden: tuple[int, ...] = eqx.field(static=True)
     activation: str = eqx.field(static=True)
     dtype: str = eqx.field(static=True)
-    bounds: tuple[_FrozenArray, _FrozenArray] = eqx.field(static=True)
-    validation_json: str = eqx.field(static=True, default="{}")
-    fit_info_json: str = eqx.field(static=True, default="{}")
+    bounds: tuple[np.ndarray, np.ndarray]
+    record: FitRecord = eqx.field(static=True, default_factory=FitRecord)
 
     def __check_init__(self) -> None:
         if self.activation not in _network.ACTIVATIONS:
@@ -138,8 +148,8 @@ class Model(eqx.Module):
                     f"{shapes.get(name, 'no such parameter')}"
                 )
         for b in self.bounds:
-            if b.array.shape != (N, self.m):
-                raise ModelError(f"input bounds must have shape {(N, self.m)}; got {b.array.shape}")
+            if np.shape(b) != (N, self.m):
+                raise ModelError(f"input bounds must have shape {(N, self.m)}; got {np.shape(b)}")
 
     # ------------------------------------------------------------ constructors
     @classmethod
@@ -177,7 +187,7 @@ class Model(eqx.Module):
             hidden=tuple(int(h) for h in hidden),
             activation=activation,
             dtype=name,
-            bounds=(_FrozenArray(lo), _FrozenArray(hi)),
+            bounds=(frozen(lo), frozen(hi)),
         )
 
     def astype(self, dtype: Any) -> Model:
@@ -218,24 +228,25 @@ class Model(eqx.Module):
 
     @property
     def u_lower(self) -> np.ndarray:
-        """Lower input bound of ``D_u``, (N, m) read-only numpy."""
-        return self.bounds[0].array
+        """Lower input bound of ``D_u``, (N, m) read-only numpy (a tracer under
+        ``jax.jit``: the bounds are leaves, so models with other boxes share code)."""
+        return self.bounds[0]
 
     @property
     def u_upper(self) -> np.ndarray:
         """Upper input bound of ``D_u``, (N, m) read-only numpy."""
-        return self.bounds[1].array
+        return self.bounds[1]
 
     @property
     def validation(self) -> dict[str, Any]:
         """Validation metrics from :func:`~iddc.model.fit` (empty for an untrained
         model); per-agent entries are numpy arrays. See :meth:`evaluate`."""
-        return _decode(self.validation_json)
+        return _decode(self.record.validation_json)
 
     @property
     def fit_info(self) -> dict[str, Any]:
         """How the model was fitted: hyper-parameters, epochs, time, samples."""
-        return json.loads(self.fit_info_json)
+        return json.loads(self.record.fit_info_json)
 
     def regressor_mask(self) -> np.ndarray:
         """(N, p) bool: the real regressor columns (False on padding slots)."""

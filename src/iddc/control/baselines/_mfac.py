@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..._errors import ParameterError
-from .._base import Controller, Observation
+from .._base import Controller, Observation, hyper
 from ._checks import check_real, check_reference, reference_row, resolve_system, saturation_flags
 
 __all__ = ["MFAC", "MFACState"]
@@ -151,15 +151,15 @@ class MFAC(Controller):
     m: int = eqx.field(static=True)
     u_lower: jax.Array
     u_upper: jax.Array
-    eta: float = eqx.field(static=True)
-    mu: float = eqx.field(static=True)
-    rho: float = eqx.field(static=True)
-    lam: float = eqx.field(static=True)
+    eta: jax.Array
+    mu: jax.Array
+    rho: jax.Array
+    lam: jax.Array
     phi0: jax.Array
-    eps: float = eqx.field(static=True)
-    diag_min: float = eqx.field(static=True)
-    diag_max: float = eqx.field(static=True)
-    offdiag_max: float = eqx.field(static=True)
+    eps: jax.Array
+    diag_min: jax.Array
+    diag_max: jax.Array
+    offdiag_max: jax.Array
 
     def __init__(
         self,
@@ -199,6 +199,8 @@ class MFAC(Controller):
         self.u_lower = jnp.asarray(lo)
         self.u_upper = jnp.asarray(hi)
         self.phi0 = jnp.asarray(self._initial_estimate(phi0))
+        for name in ("eta", "mu", "rho", "lam", "eps", "diag_min", "diag_max", "offdiag_max"):
+            setattr(self, name, hyper(getattr(self, name)))  # traced leaves from here on
 
     def _initial_estimate(self, phi0: Any) -> np.ndarray:
         N, n, m = self.n_agents, self.n, self.m

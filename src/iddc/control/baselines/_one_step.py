@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 
 from ... import _local
-from .._base import Controller, Observation
+from .._base import Controller, Observation, hyper
 from .._solvers import invert_local
 from ._checks import (
     check_choice,
@@ -112,7 +112,7 @@ class OneStepInverse(Controller):
     model: Any
     iterations: int = eqx.field(static=True)
     compensation: str | None = eqx.field(static=True)
-    residual_filter: float = eqx.field(static=True)
+    residual_filter: jax.Array
     u_lower: jax.Array
     u_upper: jax.Array
     neighbour_index: jax.Array
@@ -128,8 +128,8 @@ class OneStepInverse(Controller):
     ) -> None:
         self.iterations = check_iterations(iterations)
         self.compensation = check_choice("compensation", compensation, (None, "residual"))
-        self.residual_filter = check_real(
-            "residual_filter", residual_filter, low=0.0, high=1.0, low_open=False
+        self.residual_filter = hyper(
+            check_real("residual_filter", residual_filter, low=0.0, high=1.0, low_open=False)
         )
         check_model(model, type(self).__name__)
         lo, hi = input_box(model, type(self).__name__)

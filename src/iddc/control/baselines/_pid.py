@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 
 from ..._errors import ParameterError
-from .._base import Controller, Observation
+from .._base import Controller, Observation, hyper
 from ._checks import (
     check_choice,
     check_real,
@@ -115,9 +115,9 @@ class PID(Controller):
     m: int = eqx.field(static=True)
     u_lower: jax.Array
     u_upper: jax.Array
-    kp: float = eqx.field(static=True)
-    ki: float = eqx.field(static=True)
-    kd: float = eqx.field(static=True)
+    kp: jax.Array
+    ki: jax.Array
+    kd: jax.Array
     form: str = eqx.field(static=True)
 
     def __init__(
@@ -131,11 +131,10 @@ class PID(Controller):
         kd: float = 0.0,
         form: str = "positional",
     ) -> None:
-        self.kp = check_real("kp", kp)
-        self.ki = check_real("ki", ki)
-        self.kd = check_real("kd", kd)
-        if self.kp == 0 and self.ki == 0 and self.kd == 0:
+        gains = [check_real(name, v) for name, v in (("kp", kp), ("ki", ki), ("kd", kd))]
+        if not any(gains):
             raise ParameterError("PID needs at least one non-zero gain; got kp = ki = kd = 0")
+        self.kp, self.ki, self.kd = (hyper(g) for g in gains)
         self.form = check_choice("form", form, ("positional", "velocity"))
         n_out, lo, hi = resolve_system(system, n, u_bounds, "PID")
         self.n_agents, self.m = lo.shape

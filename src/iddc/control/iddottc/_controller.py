@@ -50,7 +50,7 @@ from .._adaptation import (
     adapted_model,
     check_adaptation,
 )
-from .._base import Controller, Observation
+from .._base import Controller, Observation, hyper
 from .._solvers import chebyshev_nodes
 from ._compensation import compensated_reference_input, filtered_residual
 from ._contraction import contraction_target, matrix_norm
@@ -182,7 +182,7 @@ class IDDOTTC(Controller):
     """
 
     model: Any
-    beta: float = eqx.field(static=True)
+    beta: jax.Array
     c: jax.Array
     eps: jax.Array
     feedback: str = eqx.field(static=True)
@@ -190,13 +190,13 @@ class IDDOTTC(Controller):
     alpha_grid: int = eqx.field(static=True)
     alpha_refine: int = eqx.field(static=True)
     iterations: int = eqx.field(static=True)
-    rcond: float = eqx.field(static=True)
+    rcond: jax.Array
     norm_iterations: int = eqx.field(static=True)
     compensation: str | None = eqx.field(static=True)
-    residual_filter: float = eqx.field(static=True)
+    residual_filter: jax.Array
     adaptation: str | None = eqx.field(static=True)
-    forgetting: float = eqx.field(static=True)
-    adapt_rate: float = eqx.field(static=True)
+    forgetting: jax.Array
+    adapt_rate: jax.Array
     chunk_size: int | None = eqx.field(static=True)
     record_matrices: bool = eqx.field(static=True)
     dtype: Any = eqx.field(static=True)
@@ -287,7 +287,7 @@ class IDDOTTC(Controller):
         ):
             raise ParameterError(f"chunk_size must be None or an integer >= 1; got {chunk_size!r}")
         self.model = model
-        self.beta = float(beta_v)
+        self.beta = hyper(beta_v)
         self.dtype = jnp.dtype(dtype or getattr(model, "dtype", None) or jnp.float32)
         self.c = jnp.asarray(c_arr, self.dtype)
         self.eps = jnp.asarray(eps_arr, self.dtype)
@@ -296,13 +296,13 @@ class IDDOTTC(Controller):
         self.alpha_grid = int(alpha_grid)
         self.alpha_refine = int(alpha_refine)
         self.iterations = int(iterations)
-        self.rcond = float(rcond)
+        self.rcond = hyper(rcond)
         self.norm_iterations = int(norm_iterations)
         self.compensation = compensation
-        self.residual_filter = float(residual_filter)
+        self.residual_filter = hyper(residual_filter)
         self.adaptation = adaptation
-        self.forgetting = float(forgetting)
-        self.adapt_rate = float(adapt_rate)
+        self.forgetting = hyper(forgetting)
+        self.adapt_rate = hyper(adapt_rate)
         self.chunk_size = None if chunk_size is None else int(chunk_size)
         self.record_matrices = bool(record_matrices)
         self.label = label

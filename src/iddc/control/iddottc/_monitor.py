@@ -10,6 +10,7 @@ row (ALGORITHM.md §5). The condition is ``max(δ_c, δ_p) < β / (2(1 + β))``.
 from __future__ import annotations
 
 import dataclasses
+from functools import partial
 from typing import Any
 
 import jax
@@ -118,36 +119,19 @@ def theorem2_monitor(
         raise ParameterError(f"beta must be > 0; got {beta!r}")
     T = trajectory.steps
     g = plant.graph
-    index, mask = jnp.asarray(g.neighbour_index), jnp.asarray(g.neighbour_mask)
     support, smask = jnp.asarray(g.support_index), jnp.asarray(g.support_mask)
     dt = jnp.asarray(diag["gain"]).dtype
     ref = jnp.asarray(trajectory.reference, dt)
-    lo, hi = jnp.asarray(plant.u_lower, dt), jnp.asarray(plant.u_upper, dt)
-    u_star, _ = reference_input(plant.local, ref, lo, hi, index, mask, iterations=30)
-    phi_star = jax.vmap(lambda Y: gather_neighbours(index, mask, Y))(ref[: T + 1])
-    ref_res = jnp.linalg.norm(
-        ref[1 : T + 1] - jax.vmap(plant.local)(ref[:T], phi_star[:T], u_star[:T]), axis=-1
-    )
     Y = jnp.asarray(trajectory.Y[:T], dt)
     U = jnp.asarray(trajectory.U, dt)
     B = jnp.asarray(diag["gain"], dt)
-
-    def per_step(y_star, ph_star, us, y, u, b):  # type: ignore[no-untyped-def]
-        x_star = Regressor(y_star, ph_star, us)
-        x = Regressor(y, gather_neighbours(index, mask, y), u)
-        alpha, resid = true_mean_value_alpha(plant.local, x_star, x)
-        jac = jacobian_rows_at(plant.local, x_star, x, alpha, mask)
-        scale = jnp.abs(plant.local(*x) - plant.local(*x_star)) + 1e-9
-        return g_from_jacobians(jac, b), resid > 1e-4 * scale + 1e-7
-
-    G_true, no_root = jax.jit(jax.vmap(per_step))(ref[:T], phi_star[:T], u_star[:T], Y, U, B)
+    G_true, no_root, ref_res = _true_g(plant, ref, Y, U, B)
     G_hat = np.full(np.shape(G_true), np.nan)
     G_hat[: T - 1] = np.asarray(diag["g_hat_prev"][1:])  # Ĝ(k) is recorded at step k + 1
     G_check = np.asarray(diag["g_check"])
 
     def norms(blocks: np.ndarray) -> np.ndarray:
-        f = jax.jit(jax.vmap(lambda b: matrix_norm(b, support, smask, norm)[0]))
-        return np.asarray(f(jnp.asarray(np.nan_to_num(blocks), dt)))
+        return np.asarray(_norms(jnp.asarray(np.nan_to_num(blocks), dt), support, smask, norm))
 
     k = np.arange(T)
     have_hat = k < T - 1
@@ -168,6 +152,41 @@ def theorem2_monitor(
         threshold=float(threshold),
         fraction=fraction,
         no_root_fraction=float(np.mean(np.asarray(no_root))),
-        reference_residual=float(jnp.max(ref_res)),
+        reference_residual=float(ref_res),
         norm=norm,
     )
+
+
+@jax.jit
+def _true_g(
+    plant: Plant, ref: jax.Array, Y: jax.Array, U: jax.Array, B: jax.Array
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """G(k) of (28) along a run (T steps), the rows without a mean-value root, and the
+    residual ‖y*(k+1) − f(x*(k))‖ of the true reference input; one program per plant
+    structure and horizon."""
+    T = Y.shape[0]
+    g = plant.graph
+    index, mask = jnp.asarray(g.neighbour_index), jnp.asarray(g.neighbour_mask)
+    lo, hi = jnp.asarray(plant.u_lower, ref.dtype), jnp.asarray(plant.u_upper, ref.dtype)
+    u_star, _ = reference_input(plant.local, ref, lo, hi, index, mask, iterations=30)
+    phi_star = jax.vmap(lambda Yk: gather_neighbours(index, mask, Yk))(ref[: T + 1])
+    ref_res = jnp.linalg.norm(
+        ref[1 : T + 1] - jax.vmap(plant.local)(ref[:T], phi_star[:T], u_star[:T]), axis=-1
+    )
+
+    def per_step(y_star, ph_star, us, y, u, b):  # type: ignore[no-untyped-def]
+        x_star = Regressor(y_star, ph_star, us)
+        x = Regressor(y, gather_neighbours(index, mask, y), u)
+        alpha, resid = true_mean_value_alpha(plant.local, x_star, x)
+        jac = jacobian_rows_at(plant.local, x_star, x, alpha, mask)
+        scale = jnp.abs(plant.local(*x) - plant.local(*x_star)) + 1e-9
+        return g_from_jacobians(jac, b), resid > 1e-4 * scale + 1e-7
+
+    G_true, no_root = jax.vmap(per_step)(ref[:T], phi_star[:T], u_star[:T], Y, U, B)
+    return G_true, no_root, jnp.max(ref_res)
+
+
+@partial(jax.jit, static_argnames="norm")
+def _norms(blocks: jax.Array, support: jax.Array, smask: jax.Array, norm: str) -> jax.Array:
+    """The matrix norm of (42) of every step's support blocks."""
+    return jax.vmap(lambda b: matrix_norm(b, support, smask, norm)[0])(blocks)

@@ -1,0 +1,290 @@
+"""The compiled closed loop: :func:`iddc.simulate`'s loop as chunks of ``lax.scan``.
+
+One chunk is one compiled program: ``CHUNK`` steps of measure → hold → controller
+step → plant step, with everything the Python loop does on the host done as array
+operations inside the scan:
+
+- a non-finite measurement of agent i is replaced by its last valid one and flagged
+  (``valid`` goes to the controller, ``held`` to the trajectory);
+- a non-finite input or a non-finite plant output freezes the carry from that step
+  on and records why (``code``) and where (``stop``);
+- the applied input, the saturation flags and the ``divergence_bound`` test are
+  computed after each chunk on the host in float64 from the chunk's outputs (the
+  same arithmetic as the Python loop, so both give the same trajectories bitwise).
+
+Every chunk has the same length (the last one is padded, its extra steps masked), so
+a run of any horizon compiles one program per (plant, controller) structure, and a
+progress bar and an early stop after divergence still work between chunks. The
+plant and the controller are pytrees: plants, models and controllers that differ only
+in array values share that program.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import equinox as eqx
+import jax
+import jax.extend as jex
+import jax.numpy as jnp
+import numpy as np
+
+from ._errors import Status
+from .control._base import Controller, Observation
+from .plant import Plant
+
+__all__ = [
+    "CHUNK", "Carry", "can_compile", "fixed_types", "init_controller", "run", "run_chunk",
+    "start", "with_saturation", "working_dtype",
+]
+
+#: Steps per compiled chunk (a fixed length: one program for every horizon).
+CHUNK = 64
+
+#: ``Carry.code`` values.
+RUNNING, NONFINITE_INPUT, NONFINITE_OUTPUT = 0, 1, 2
+
+
+class Carry(NamedTuple):
+    """What one step hands the next: the true output Y(k) and the held measurement
+    y(k) with its validity, the controller state, and the stop code and step."""
+
+    Y: jax.Array
+    y_meas: jax.Array
+    valid: jax.Array
+    state: Any
+    code: jax.Array
+    stop: jax.Array
+
+
+@eqx.filter_jit
+def init_controller(controller: Controller, reference: jax.Array, y0: jax.Array) -> Any:
+    """``controller.init`` compiled once per controller structure (both loops use it)."""
+    return controller.init(reference, y0)
+
+
+def _hold(y: jax.Array, last: jax.Array) -> tuple[jax.Array, jax.Array]:
+    valid = jnp.all(jnp.isfinite(y), axis=1)
+    return jnp.where(valid[:, None], y, last), valid
+
+
+@eqx.filter_jit
+def start(
+    plant: Plant, controller: Controller, reference: jax.Array, Y0: jax.Array, key: jax.Array
+) -> tuple[Carry, jax.Array, jax.Array]:
+    """Measure y(0) (the preset Y(0) stands in for lost values) and initialise the
+    controller; returns the first carry, y(0) as measured (held) and the held flags."""
+    y, valid = _hold(plant.measure(Y0, key), Y0)
+    state = controller.init(reference, y)
+    zero = jnp.zeros((), jnp.int32)
+    return Carry(Y0, y, valid, state, zero, zero), y, ~valid
+
+
+@eqx.filter_jit
+def run_chunk(
+    plant: Plant, changed: Plant | None, controller: Controller, carry: Carry,
+    ks: jax.Array, keys: jax.Array, steps: jax.Array, change_at: jax.Array,
+) -> tuple[Carry, dict[str, Any]]:  # fmt: skip
+    """``len(ks)`` closed-loop steps from ``carry``; steps k ≥ ``steps`` or after a
+    stop leave the carry unchanged. ``keys[j]`` is the noise key of y(ks[j] + 1).
+
+    Returns the last carry and, per step, the controller's input ``u`` (unclipped),
+    the plant output ``Y`` = Y(k+1), the held measurement ``y`` = y(k+1) with its
+    ``held`` flags, and the controller's diagnostics.
+    """
+    dtype = carry.y_meas.dtype
+
+    def plant_step(Y: jax.Array, u: jax.Array, k: jax.Array) -> jax.Array:
+        if changed is None:
+            return plant._step(Y, u)
+        # both branches in one dtype (the loop records either plant's output as float64;
+        # a widening cast is exact)
+        dt = jnp.promote_types(
+            jax.eval_shape(plant._step, Y, u).dtype, jax.eval_shape(changed._step, Y, u).dtype
+        )
+        return jax.lax.cond(
+            k >= change_at,
+            lambda: changed._step(Y, u).astype(dt),
+            lambda: plant._step(Y, u).astype(dt),
+        )
+
+    def body(c: Carry, xs: tuple[jax.Array, jax.Array]) -> tuple[Carry, dict[str, Any]]:
+        k, key = xs
+        obs = Observation(k, c.y_meas, c.valid)
+        # the barriers keep XLA from fusing the controller, the plant and the sensor
+        # into each other: each is computed exactly as in its own program (the Python
+        # loop's), so both loops give the same numbers bitwise
+        u, state = jax.lax.optimization_barrier(controller.step(c.state, obs))
+        diag = controller.diagnostics(state)
+        running = (c.code == RUNNING) & (k < steps)
+        u_ok = jnp.all(jnp.isfinite(u))
+        Y_next = jax.lax.optimization_barrier(plant_step(c.Y, u.astype(dtype), k))
+        y_ok = jnp.all(jnp.isfinite(Y_next))
+        y_raw = jax.lax.optimization_barrier(plant.measure(Y_next.astype(dtype), key))
+        y, valid = _hold(y_raw, c.y_meas)
+        advance = running & u_ok
+        code = jnp.where(
+            running & ~u_ok, NONFINITE_INPUT, jnp.where(advance & ~y_ok, NONFINITE_OUTPUT, c.code)
+        )
+        new = Carry(
+            Y=jnp.where(advance, Y_next.astype(dtype), c.Y),
+            y_meas=jnp.where(advance, y, c.y_meas),
+            valid=jnp.where(advance, valid, c.valid),
+            state=jax.tree_util.tree_map(lambda a, b: jnp.where(advance, a, b), state, c.state),
+            code=code.astype(jnp.int32),
+            stop=jnp.where(running & (code != RUNNING), k, c.stop).astype(jnp.int32),
+        )
+        return new, {"u": u, "Y": Y_next, "y": y, "held": ~valid, "diag": diag}
+
+    return jax.lax.scan(body, carry, (ks, keys))
+
+
+def fixed_types(controller: Controller, carry: Carry) -> bool:
+    """Whether ``controller.step`` returns a state of the same shapes and dtypes as it
+    takes (a scan carry must); a controller whose state changes dtype after the first
+    step (e.g. float32 measurements into a float64 model) runs in the Python loop."""
+    obs = Observation(jnp.zeros((), jnp.int32), carry.y_meas, carry.valid)
+    _, out = jax.eval_shape(controller.step, carry.state, obs)
+    same = jax.tree_util.tree_map(
+        lambda a, b: a.shape == b.shape and a.dtype == b.dtype, carry.state, out
+    )
+    return all(jax.tree_util.tree_leaves(same))
+
+
+def _scan_jaxpr(jaxpr: Any) -> bool:
+    for eqn in jaxpr.eqns:
+        if "callback" in eqn.primitive.name:
+            return True
+        for sub in jex.core.jaxprs_in_params(eqn.params):
+            if _scan_jaxpr(sub):
+                return True
+    return False
+
+
+def can_compile(plant: Plant, dtype: Any) -> bool:
+    """True when ``plant`` is a plain JAX function the scan can trace: its class keeps
+    :class:`Plant`'s ``step`` and ``measure`` and its step calls no host callback."""
+    if type(plant).step is not Plant.step or type(plant).measure is not Plant.measure:
+        return False
+    Y = jax.ShapeDtypeStruct((plant.n_agents, plant.n), dtype)
+    U = jax.ShapeDtypeStruct((plant.n_agents, plant.m), dtype)
+    leaves, treedef = jax.tree_util.tree_flatten(plant)
+    shapes = tuple((np.shape(x), str(getattr(x, "dtype", type(x)))) for x in leaves)
+    shapes += (np.dtype(dtype).str,)
+    if (treedef, shapes) not in _CHECKED:
+        try:
+            jaxpr = jax.make_jaxpr(lambda p, a, b: p._step(a, b))(plant, Y, U)
+        except Exception:
+            return False
+        if len(_CHECKED) > 256:
+            _CHECKED.clear()
+        _CHECKED[(treedef, shapes)] = not _scan_jaxpr(jaxpr.jaxpr)
+    return _CHECKED[(treedef, shapes)]
+
+
+_CHECKED: dict[Any, bool] = {}
+
+
+def working_dtype(controller: Controller) -> Any:
+    """The dtype measurements are passed in: the controller's, else its model's, else
+    float32."""
+    for obj in (controller, getattr(controller, "model", None)):
+        dt = getattr(obj, "dtype", None)
+        if dt is not None:
+            return jnp.dtype(dt)
+    return jnp.dtype(jnp.float32)
+
+
+def run(
+    plant: Plant, controller: Controller, ref: np.ndarray, steps: int, Y: np.ndarray,
+    dtype: Any, keys: jax.Array, change_at: int, changed: Plant, divergence_bound: float,
+    bar: Any,
+) -> tuple[Any, ...]:  # fmt: skip
+    """The closed loop as compiled chunks of ``lax.scan`` (the module docstring); None when
+    the controller's state is no fixed type (the Python loop then runs)."""
+    L = CHUNK
+    n_chunks = -(-steps // L)
+    ks = np.arange(n_chunks * L, dtype=np.int32)
+    # y(k + 1)'s key at step k; the padding steps (masked) reuse the last key
+    step_keys = keys[np.minimum(ks + 1, steps)]
+    other = None if changed is plant else changed
+    carry, y0_meas, held0 = start(
+        plant, controller, jnp.asarray(ref, dtype), jnp.asarray(Y, dtype), keys[0]
+    )
+    if not fixed_types(controller, carry):
+        if bar is not None:
+            bar[0].reset(bar[1])
+        return None  # the state changes dtype from step to step: no scan carry
+    chunks: list[dict[str, Any]] = []
+    status, message, T = Status.SUCCESS, Status.SUCCESS.message, steps
+    steps_a, change_a = jnp.asarray(steps, jnp.int32), jnp.asarray(min(change_at, 2**31 - 1))
+    for c in range(n_chunks):
+        sl = slice(c * L, (c + 1) * L)
+        carry, out = run_chunk(
+            plant, other, controller, carry, jnp.asarray(ks[sl]), step_keys[sl], steps_a, change_a
+        )
+        chunks.append(out)
+        if bar is not None:
+            bar[0].update(bar[1], advance=min(L, steps - c * L))
+        code = int(carry.code)
+        k_sl = ks[sl][ks[sl] < steps]
+        err = np.abs(np.asarray(out["Y"][: k_sl.size], float) - ref[k_sl + 1])
+        over = np.flatnonzero(err.max(axis=(1, 2), initial=0.0) > divergence_bound)
+        k_over = int(k_sl[over[0]]) if over.size else steps
+        k_stop = int(carry.stop) if code != RUNNING else steps
+        if min(k_over, k_stop) < steps:
+            break
+    host = {k: np.concatenate([np.asarray(c[k]) for c in chunks]) for k in ("u", "Y", "y", "held")}
+    Ys_all = np.asarray(host["Y"], float)
+    diag_all = {
+        k: np.concatenate([np.asarray(ch["diag"][k]) for ch in chunks]) for k in chunks[0]["diag"]
+    }
+    if code == NONFINITE_INPUT and k_stop <= k_over:
+        T = k_stop
+        u = np.asarray(host["u"][T], float)
+        status, message = Status.NONFINITE_INPUT, (
+            f"{Status.NONFINITE_INPUT.message} (step {T}, agents "
+            f"{np.flatnonzero(~np.all(np.isfinite(u), axis=1)).tolist()})"
+        )
+    elif code == NONFINITE_OUTPUT and k_stop <= k_over:
+        T = k_stop + 1
+        finite = np.all(np.isfinite(Ys_all[k_stop]), axis=1)
+        status, message = Status.DIVERGED, (
+            f"{Status.DIVERGED.message} (step {T}: the outputs of agents "
+            f"{np.flatnonzero(~finite).tolist()} are not finite)"
+        )
+    elif k_over < steps:
+        T = k_over + 1
+        err = np.abs(Ys_all[k_over] - ref[T])
+        status, message = Status.DIVERGED, (
+            f"{Status.DIVERGED.message} (step {T}: max |e| = {err.max():.3g} > "
+            f"{divergence_bound:.3g})"
+        )
+    u_raw = np.asarray(host["u"][:T], float)
+    u_applied = np.clip(u_raw, plant.u_lower, plant.u_upper)
+    diagnostics = with_saturation(
+        {k: v[:T] for k, v in diag_all.items()}, u_raw, u_applied, plant, axis=2
+    ) if T else {}  # fmt: skip
+    Ys = np.concatenate([Y[None], Ys_all[:T]])
+    Yms = np.concatenate([np.asarray(y0_meas, float)[None], np.asarray(host["y"][:T], float)])
+    held = np.concatenate([np.asarray(held0)[None], np.asarray(host["held"][:T])])
+    if status == Status.DIVERGED:  # stopped right after a plant step: measure once more
+        Yms[T], held[T] = Ys[T], False
+    return Ys, Yms, u_applied, held, diagnostics, status, message
+
+
+def with_saturation(
+    diag: dict[str, Any], u: np.ndarray, u_applied: np.ndarray, plant: Plant, axis: int = 1
+) -> dict[str, Any]:
+    """The controller's diagnostics with ``saturated`` (N,) always present: an input the
+    runner had to clip counts as saturated, and a controller that records no flag of its
+    own gets one from the applied input (a component on a bound of D_u)."""
+    out = dict(diag)
+    clipped = np.any(u != u_applied, axis=axis)
+    if "saturated" in out:
+        out["saturated"] = np.asarray(out["saturated"], bool) | clipped
+    else:
+        tol = 1e-6 * (plant.u_upper - plant.u_lower)
+        on_bound = (u_applied <= plant.u_lower + tol) | (u_applied >= plant.u_upper - tol)
+        out["saturated"] = np.any(on_bound, axis=axis) | clipped
+    return out

@@ -1,0 +1,195 @@
+"""Compile once: values are leaves, the closed loop is one compiled scan.
+
+Models, plants and controllers that differ only in array values (another fit,
+another plant instance or noise level, other hyper-parameter values) must share
+compiled code; the compiled rollout must give the Python loop's trajectories bitwise
+(float64, CPU), including every way a run can stop early.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax._src import monitoring
+from test_faults import Probe, reference, ring3, unstable
+
+import iddc
+from iddc import Status, benchmarks
+from iddc.robustness import changed_plant
+
+_LOWERING = "/jax/core/compile/jaxpr_to_mlir_module_duration"
+_COUNT = {"n": 0}
+
+
+def _listener(event: str, duration: float, **kwargs: Any) -> None:
+    if event == _LOWERING:
+        _COUNT["n"] += 1
+
+
+monitoring.register_event_duration_secs_listener(_listener)
+
+
+@contextmanager
+def new_programs() -> Iterator[dict[str, int]]:
+    """Counts the programs JAX lowers (every jit cache miss lowers one) in the block."""
+    out = {"n": 0}
+    start = _COUNT["n"]
+    try:
+        yield out
+    finally:
+        out["n"] = _COUNT["n"] - start
+
+
+@pytest.fixture(scope="module")
+def ring4() -> dict[str, Any]:
+    plant = benchmarks.make("ring4_siso")
+    data = iddc.excite(plant, 400, seed=0)
+    models = [iddc.fit(data, hidden=(8, 8), epochs=3, seed=s, quiet=True) for s in (0, 1)]
+    return {"plant": plant, "models": models, "ref": benchmarks.default_reference("ring4_siso", 40)}
+
+
+def test_a_new_fit_plant_instance_or_hyper_parameter_value_compiles_nothing(ring4) -> None:
+    plant, (m0, m1), ref = ring4["plant"], ring4["models"], ring4["ref"]
+    assert m0.fit_info["seconds"] != m1.fit_info["seconds"]  # two fits, with their own reports
+    iddc.simulate(plant, iddc.IDDOTTC(m0, beta=0.5, c=-0.3), ref, 40)  # warm-up
+    iddc.simulate(plant, iddc.MFAC(plant), ref, 40)
+    iddc.simulate(plant, iddc.PID(plant), ref, 40)
+    iddc.simulate(plant, iddc.OneStepInverse(m0), ref, 40)
+    with new_programs() as count:
+        other_plant = benchmarks.make("ring4_siso")  # a new instance (and its checks)
+        a = iddc.simulate(other_plant, iddc.IDDOTTC(m1, beta=0.5, c=-0.3), ref, 40)
+        b = iddc.simulate(
+            plant, iddc.IDDOTTC(m0, beta=0.9, c=-0.2, eps=1e-2, rcond=1e-5), ref, 40
+        )
+        iddc.simulate(plant, iddc.MFAC(plant, rho=1.0, lam=0.3, eta=0.5, mu=2.0), ref, 40)
+        iddc.simulate(plant, iddc.PID(plant, kp=0.2, ki=0.1, kd=0.05), ref, 40)
+        iddc.simulate(plant, iddc.OneStepInverse(m1), ref, 40)
+    assert count["n"] == 0
+    assert a.ok and b.ok
+    assert not np.array_equal(a.U, b.U)  # the values did change the runs
+
+
+def test_plants_of_one_family_share_code_across_parameter_draws_and_noise() -> None:
+    ref = benchmarks.default_reference("scalable_ring", 20, n_agents=6)
+    p0 = benchmarks.make("scalable_ring", n_agents=6, seed=0, noise_std=0.01)
+    iddc.simulate(p0, iddc.Oracle(p0), ref, 20)
+    with new_programs() as count:
+        p1 = benchmarks.make("scalable_ring", n_agents=6, seed=1, noise_std=0.02)
+        t = iddc.simulate(p1, iddc.Oracle(p1), ref, 20)
+    assert count["n"] == 0 and t.ok
+    # the parameters really are the new draw's
+    assert not np.array_equal(p1.params["a1"], p0.params["a1"])
+
+
+def test_the_theorem2_monitor_compiles_once_per_shape(ring4) -> None:
+    plant, (m0, m1), ref = ring4["plant"], ring4["models"], ring4["ref"]
+    t0 = iddc.simulate(plant, iddc.IDDOTTC(m0), ref, 40)
+    t1 = iddc.simulate(plant, iddc.IDDOTTC(m1, beta=0.8), ref, 40)
+    r0 = iddc.theorem2_monitor(plant, t0, beta=0.5)
+    with new_programs() as count:
+        r1 = iddc.theorem2_monitor(benchmarks.make("ring4_siso"), t1, beta=0.8)
+    assert count["n"] == 0
+    assert not np.array_equal(r0.delta_c, r1.delta_c, equal_nan=True)
+
+
+def test_fit_reports_do_not_enter_the_pytree_structure(ring4) -> None:
+    m0, m1 = ring4["models"]
+    assert jax.tree_util.tree_structure(m0) == jax.tree_util.tree_structure(m1)
+    assert m0.fit_info["hyper_parameters"]["seed"] == 0
+    assert m1.fit_info["hyper_parameters"]["seed"] == 1
+
+
+def test_hyper_parameters_are_traced_values_that_take_the_arrays_dtype() -> None:
+    plant = ring3()
+    ctrl = iddc.IDDOTTC(plant, beta=0.7, dtype=jnp.float32)
+    assert float(ctrl.beta) == 0.7 and ctrl.beta.weak_type
+    leaves = jax.tree_util.tree_leaves(ctrl)
+    assert any(leaf is ctrl.beta for leaf in leaves)  # a leaf, not static structure
+    pid = iddc.PID(plant, kp=0.4)
+    traj = iddc.simulate(plant, pid, reference(), 5)
+    assert traj.diagnostics["saturated"].dtype == bool
+    assert float(pid.kp) == 0.4
+
+
+# ----------------------------------------------------------- the compiled loop
+def _x64_plus(plant: Any) -> Any:
+    return iddc.IDDOTTC.plus(plant, dtype=jnp.float64)
+
+
+_CASES: dict[str, Callable[[], tuple[Any, Any, Any, int, dict[str, Any]]]] = {
+    "iddottc with noise": lambda: (
+        ring3(noise_std=0.02), iddc.IDDOTTC(ring3(), c=-0.3, dtype=jnp.float64), reference(),
+        30, {"seed": 3},
+    ),
+    "plus, plant change": lambda: (
+        benchmarks.make("ring4_siso"), _x64_plus(benchmarks.make("ring4_siso")),
+        benchmarks.default_reference("ring4_siso", 70), 70,
+        {"plant_change": (35, changed_plant(benchmarks.make("ring4_siso"), 1.3))},
+    ),
+    "mfac, longer than a chunk": lambda: (
+        ring3(), iddc.MFAC(ring3()), reference(150), 150, {}
+    ),
+    "diverges past the bound": lambda: (
+        unstable(), Probe(u_value=0.0), reference(), 30, {"y0": [0.3]}
+    ),
+    "output turns nan": lambda: (
+        unstable(nan_above=1.0), Probe(), reference(), 30, {"y0": [[0.3], [0.01], [0.01]]}
+    ),
+    "non-finite input": lambda: (ring3(), Probe(u_value=0.1, nan_at=3), reference(), 30, {}),
+    "saturating pid": lambda: (ring3(), iddc.PID(ring3()), 5.0 * reference(), 30, {}),
+}
+
+
+@pytest.mark.parametrize("case", list(_CASES))
+def test_the_compiled_loop_equals_the_python_loop_bitwise(case: str) -> None:
+    with jax.enable_x64(True):
+        plant, ctrl, ref, steps, kw = _CASES[case]()
+        fast = iddc.simulate(plant, ctrl, ref, steps, compiled=True, **kw)
+        slow = iddc.simulate(plant, ctrl, ref, steps, compiled=False, **kw)
+    assert fast.status == slow.status and fast.message == slow.message
+    for name in ("Y", "Y_measured", "U", "held"):
+        a, b = getattr(fast, name), getattr(slow, name)
+        assert a.shape == b.shape and a.dtype == b.dtype, name
+        np.testing.assert_array_equal(a, b, err_msg=name)
+    assert fast.diagnostics.keys() == slow.diagnostics.keys()
+    for key in slow.diagnostics:
+        np.testing.assert_array_equal(fast.diagnostics[key], slow.diagnostics[key], err_msg=key)
+
+
+def test_the_early_stops_are_the_documented_ones() -> None:
+    """The bitwise cases above really cover each way a run can end."""
+    with jax.enable_x64(True):
+        statuses = {case: iddc.simulate(*_CASES[case]()[:4], **_CASES[case]()[4]).status
+                    for case in _CASES}  # fmt: skip
+    assert statuses["diverges past the bound"] == Status.DIVERGED
+    assert statuses["output turns nan"] == Status.DIVERGED
+    assert statuses["non-finite input"] == Status.NONFINITE_INPUT
+    assert statuses["mfac, longer than a chunk"] == Status.SUCCESS
+
+
+def test_compiled_true_where_the_plant_is_not_a_jax_function_is_an_error() -> None:
+    def fault(k: int, y: np.ndarray) -> np.ndarray:
+        return y
+
+    with pytest.raises(iddc.ParameterError, match="compiled=True needs a plant that is a JAX"):
+        iddc.simulate(ring3(), Probe(), reference(), 5, compiled=True, measurement_fault=fault)
+    # the default falls back to the Python loop there, and still runs
+    assert iddc.simulate(ring3(), Probe(), reference(), 5, measurement_fault=fault).ok
+
+
+def test_a_host_callback_in_the_plant_selects_the_python_loop() -> None:
+    from iddc import _rollout
+
+    def step(Y: Any, U: Any) -> Any:
+        shape = jax.ShapeDtypeStruct(Y.shape, Y.dtype)
+        return jax.pure_callback(lambda y: np.asarray(0.5 * y, y.dtype), shape, Y) + U
+
+    plant = iddc.Plant(iddc.Graph.ring(3), 1, 1, step, u_bounds=(-1, 1), check=False)
+    assert not _rollout.can_compile(plant, jnp.float32)
+    assert _rollout.can_compile(ring3(), jnp.float32)
