@@ -15,11 +15,14 @@ zero means the compiled code was shared). The Python step-by-step loop
 Part 2 (``scalable_ring``, N = ``--large`` agents, n = m = 2, 64×64 MLP, float32,
 ``record_matrices=False``): the bare jitted IDDOTTC step on a fixed state (the
 latency of ``benchmarks/step_latency.py``) against the closed loop per step,
-compiled and Python, warm, over ``--steps`` steps. The closed loop's time includes
-its start (the reference input (32) for the horizon) and the host's bookkeeping.
+compiled and Python, warm, over ``--steps`` steps. Reported apart: the scan itself
+(one compiled chunk of 64 steps, per step) and the start (measuring y(0) and the
+controller's init, which solves the reference input (32) for the whole horizon); the
+whole ``simulate`` per step includes both and the host's bookkeeping.
 
 Goals (issue "compile once"): new model or plant ≤ 1.5 × warm; warm ≤ 1 ms a step at
-N = 4; at N = 1,000 the closed loop ≤ 1.2 × the bare step.
+N = 4; at N = 1,000 the closed loop ≤ 1.2 × the bare step (the scan's per-step time;
+the start is a once-per-run cost that grows with the horizon).
 """
 
 from __future__ import annotations
@@ -136,14 +139,45 @@ def part_large(n_agents: int, steps: int, repeats: int) -> dict[str, Any]:
             ts.append(time.perf_counter() - t)
         return statistics.median(ts) / steps
 
+    # the scan alone: one chunk of CHUNK steps from a started loop
+    from iddc import _rollout
+
+    refj = jnp.asarray(ref, jnp.float32)
+    y0 = jnp.zeros((n_agents, 2), jnp.float32)
+    keys = jax.random.split(jax.random.key(0), _rollout.CHUNK + 1)
+    ks = jnp.arange(_rollout.CHUNK, dtype=jnp.int32)
+    big = jnp.asarray(2**30, jnp.int32)
+
+    def start() -> Any:
+        return jax.block_until_ready(_rollout.start(plant, ctrl, refj, y0, keys[0]))
+
+    def chunk(carry: Any) -> Any:
+        return jax.block_until_ready(
+            _rollout.run_chunk(plant, None, ctrl, carry, ks, keys[1:], jnp.asarray(steps), big)
+        )
+
+    carry = start()[0]
+    chunk(carry)
+    t_start, t_chunk = [], []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        carry = start()[0]
+        t_start.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        chunk(carry)
+        t_chunk.append(time.perf_counter() - t)
+    scan = statistics.median(t_chunk) / _rollout.CHUNK
     comp = closed(True)
     loop = closed(False)
     return {
         "n_agents": n_agents,
         "steps": steps,
         "bare_step_ms": 1e3 * bare,
+        "scan_ms_per_step": 1e3 * scan,
+        "start_s": statistics.median(t_start),
         "closed_loop_compiled_ms_per_step": 1e3 * comp,
         "closed_loop_python_ms_per_step": 1e3 * loop,
+        "scan_over_bare": scan / bare,
         "compiled_over_bare": comp / bare,
         "python_over_bare": loop / bare,
     }
@@ -171,6 +205,11 @@ def main(argv: list[str] | None = None) -> int:
         out["large"] = big = part_large(args.large, args.large_steps, max(2, args.repeats // 2))
         print(f"\nscalable_ring N = {big['n_agents']}, {big['steps']} steps (float32)")
         print(f"bare step                 {big['bare_step_ms']:8.2f} ms")
+        print(
+            f"scan, per step            {big['scan_ms_per_step']:8.2f} ms/step "
+            f"({big['scan_over_bare']:.2f} x bare)"
+        )
+        print(f"start (reference input (32) for the horizon, y(0), init) {big['start_s']:.2f} s")
         print(
             f"closed loop, compiled     {big['closed_loop_compiled_ms_per_step']:8.2f} ms/step "
             f"({big['compiled_over_bare']:.2f} x bare)"

@@ -72,7 +72,11 @@ def _lm(
     hi: jax.Array,
     iterations: int,
 ) -> tuple[jax.Array, jax.Array]:
-    """Projected Levenberg–Marquardt from one start; returns (u, cost) per agent."""
+    """Projected Levenberg–Marquardt from one start; returns (u, cost) per agent.
+
+    Stops early once every agent's residual is at the dtype's rounding level
+    (``_CONVERGED``), after at most ``iterations`` iterations.
+    """
     m = u0.shape[1]
     eye = jnp.eye(m, dtype=u0.dtype)
 
@@ -80,10 +84,14 @@ def _lm(
         r = target - fn(y, phi, u)
         return jnp.sum(r * r, axis=1)
 
-    def body(_: int, carry: tuple[jax.Array, jax.Array, jax.Array]) -> tuple:
-        u, c, mu = carry
-        r = target - fn(y, phi, u)
-        J = input_jacobian(fn, y, phi, u)  # (N, n, m)
+    tol = _tolerance(target, _CONVERGED)
+
+    def unfinished(carry: tuple[jax.Array, ...]) -> jax.Array:
+        return (carry[0] < iterations) & jnp.any(carry[2] > tol)
+
+    def body(carry: tuple[jax.Array, ...]) -> tuple:
+        i, u, c, mu = carry
+        r, J = _residual_and_jacobian(fn, y, phi, target, u)  # (N, n), (N, n, m)
         JtJ = jnp.einsum("inm,inp->imp", J, J)
         Jtr = jnp.einsum("inm,in->im", J, r)
         scale = jnp.trace(JtJ, axis1=1, axis2=2)[:, None, None] / m + 1e-12
@@ -96,12 +104,44 @@ def _lm(
         c = jnp.where(better, c_new, c)
         mu = jnp.where(better, mu * 0.3, mu * 4.0)
         mu = jnp.clip(mu, 1e-9, 1e9)
-        return u, c, mu
+        return i + 1, u, c, mu
 
     u0 = jnp.clip(u0, lo, hi)
     mu0 = jnp.full(u0.shape[:1], 1e-3, dtype=u0.dtype)
-    u, c, _ = jax.lax.fori_loop(0, iterations, body, (u0, cost(u0), mu0))
+    start = (jnp.zeros((), jnp.int32), u0, cost(u0), mu0)
+    _, u, c, _ = jax.lax.while_loop(unfinished, body, start)
     return u, c
+
+
+def _residual_and_jacobian(
+    fn: LocalFn, y: jax.Array, phi: jax.Array, target: jax.Array, u: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """``target − fn(u)`` and ``∂fn/∂u`` (N, n, m) in one pass: the m tangents are
+    vmapped around one JVP, so the primal is evaluated once."""
+    eye = jnp.eye(u.shape[1], dtype=u.dtype)
+
+    def tangent(e: jax.Array) -> tuple[jax.Array, jax.Array]:
+        return jax.jvp(lambda uu: fn(y, phi, uu), (u,), (jnp.broadcast_to(e, u.shape),))
+
+    f, J = jax.vmap(tangent, out_axes=(None, -1))(eye)
+    return target - f, J
+
+
+def _tolerance(target: jax.Array, epsilons: float) -> jax.Array:
+    """(N,) cost ``‖target − f‖²`` of a residual of ``epsilons`` machine epsilons of
+    the target's scale ``1 + ‖target‖``."""
+    eps = jnp.finfo(target.dtype).eps
+    scale = 1.0 + jnp.sqrt(jnp.sum(target * target, axis=1))
+    return (epsilons * eps * scale) ** 2
+
+
+#: A solve has converged (and stops) at a residual of 4 machine epsilons of the
+#: target's scale (5e-7 relative in float32, 9e-16 in float64).
+_CONVERGED = 4.0
+#: A warm solve has found the target (and the other starts are skipped) at 1,000
+#: epsilons (1.2e-4 relative in float32): below it the cost is a root's, not a
+#: local minimum's.
+_REACHED = 1000.0
 
 
 def invert_local(
@@ -123,10 +163,14 @@ def invert_local(
     y, phi, target : (N, n), (N, d_max, n), (N, n)
     lo, hi : (N, m) input box
     u_warm : (N, m), optional
-        A warm start (e.g. the previous step's solution); tried beside the box
-        centre, zero and the quarter points of the box.
+        A warm start (e.g. the previous step's solution), tried first. Zero, the box
+        centre and the points at 20 % and 80 % of the box are tried always without a
+        warm start, and with one only when some agent's warm solve has not reached
+        its target (a residual above 1,000 machine epsilons of the target's scale,
+        e.g. an unreachable reference); the lowest cost wins, the warm start on ties.
     iterations : int
-        Levenberg–Marquardt iterations per start.
+        Most Levenberg–Marquardt iterations per start (each start stops once every
+        agent has converged).
 
     Returns
     -------
@@ -138,14 +182,26 @@ def invert_local(
     target = jnp.asarray(target, y.dtype)
     fn = with_dtype(fn, y.dtype)
     starts = [jnp.zeros_like(lo), 0.5 * (lo + hi), lo + 0.2 * (hi - lo), lo + 0.8 * (hi - lo)]
-    if u_warm is not None:
-        starts.insert(0, jnp.asarray(u_warm, y.dtype))
-    U0 = jnp.stack(starts)
-    us, cs = jax.vmap(lambda u0: _lm(fn, y, phi, target, u0, lo, hi, iterations))(U0)
-    best = jnp.argmin(cs, axis=0)  # (N,)
-    u = jnp.take_along_axis(us, best[None, :, None], axis=0)[0]
-    c = jnp.take_along_axis(cs, best[None, :], axis=0)[0]
-    return u, c
+
+    def multi_start(first: tuple[jax.Array, jax.Array] | None) -> tuple[jax.Array, jax.Array]:
+        us, cs = jax.vmap(lambda u0: _lm(fn, y, phi, target, u0, lo, hi, iterations))(
+            jnp.stack(starts)
+        )
+        if first is not None:  # the warm start's solution comes first (wins ties)
+            us, cs = jnp.concatenate([first[0][None], us]), jnp.concatenate([first[1][None], cs])
+        best = jnp.argmin(cs, axis=0)  # (N,)
+        u = jnp.take_along_axis(us, best[None, :, None], axis=0)[0]
+        c = jnp.take_along_axis(cs, best[None, :], axis=0)[0]
+        return u, c
+
+    if u_warm is None:
+        return multi_start(None)
+    # the warm start alone where it reaches the target (a smooth reference: nearly
+    # always); the other starts only when some agent's warm solve did not converge
+    warm = _lm(fn, y, phi, target, jnp.asarray(u_warm, y.dtype), lo, hi, iterations)
+    return jax.lax.cond(
+        jnp.any(warm[1] > _tolerance(target, _REACHED)), lambda: multi_start(warm), lambda: warm
+    )
 
 
 def bounded_scalar_min(
