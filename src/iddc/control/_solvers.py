@@ -22,6 +22,7 @@
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 
 import jax
@@ -301,6 +302,29 @@ def _barycentric_matrix(nodes: jax.Array, x: jax.Array) -> jax.Array:
     return jax.vmap(lambda xi: barycentric(eye, nodes, jnp.full((count,), xi)))(x)
 
 
+def _fine_grid_impl(nodes: jax.Array, sub: int) -> tuple[jax.Array, jax.Array]:
+    frac = jnp.arange(sub, dtype=nodes.dtype) / sub
+    fine = jnp.concatenate(
+        [(nodes[:-1, None] + frac[None] * (nodes[1:] - nodes[:-1])[:, None]).ravel(), nodes[-1:]]
+    )
+    return fine, _barycentric_matrix(nodes, fine)
+
+
+@functools.lru_cache(maxsize=32)
+def _fine_grid(nodes: bytes, dtype: str, sub: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each cell between the nodes cut into ``sub``: the fine grid (M,) and the (M, G)
+    matrix P with ``P @ values = barycentric(values, nodes, fine)``.
+
+    Constants of any jitted caller, computed once per process by one compiled
+    program, called as an executable so that it runs even inside a caller's trace
+    (op by op, eagerly, the same arithmetic costs ~40 compilations)."""
+    nd = np.frombuffer(nodes, dtype)
+    spec = jax.ShapeDtypeStruct(nd.shape, nd.dtype)
+    compiled = jax.jit(_fine_grid_impl, static_argnums=1).lower(spec, sub).compile()
+    fine, interp = compiled(nd)
+    return np.asarray(fine), np.asarray(interp)
+
+
 def interpolated_root_or_min(
     values: jax.Array, nodes: jax.Array, *, iterations: int = 6, subdivisions: int = 16
 ) -> tuple[jax.Array, jax.Array]:
@@ -342,16 +366,12 @@ def interpolated_root_or_min(
 
     # 2. the interpolant on the fine grid (node q is fine point q * subdivisions)
     sub = subdivisions
-    # the fine grid and its interpolation matrix depend on the nodes alone: evaluated
-    # once, as constants of a jitted caller, when the nodes are concrete (they are)
-    with jax.ensure_compile_time_eval():
-        nodes = jnp.asarray(nodes, dtype)
-        frac = jnp.arange(sub, dtype=dtype) / sub
-        fine = jnp.concatenate(
-            [(nodes[:-1, None] + frac[None] * (nodes[1:] - nodes[:-1])[:, None]).ravel(),
-             nodes[-1:]]
-        )  # fmt: skip
-        interp = _barycentric_matrix(nodes, fine)
+    # the fine grid and its interpolation matrix depend on the nodes alone (concrete:
+    # chebyshev_nodes returns numpy): constants of a jitted caller, built on the host
+    # once per process (evaluated eagerly in JAX they cost ~40 compilations)
+    fine, interp = map(jnp.asarray, _fine_grid(np.asarray(nodes, dtype).tobytes(),
+                                               np.dtype(dtype).str, sub))  # fmt: skip
+    nodes = jnp.asarray(nodes, dtype)
     n_fine = fine.shape[0]
     vf = interp @ flat  # (M, K)
     vf = vf.at[::sub].set(flat)  # exactly the node values at the nodes
