@@ -434,11 +434,19 @@ def save_figure(
         )
     base = Path(path_without_suffix)
     written = []
-    for fmt in formats:
-        buf = io.BytesIO()
-        meta = {"svg": {"Date": None}, "pdf": {"CreationDate": None}}.get(fmt)
-        fig.savefig(buf, format=fmt, dpi=dpi, metadata=meta)
-        path = base.parent / f"{base.name}.{fmt}"
-        atomic_write_bytes(path, buf.getvalue())
-        written.append(path)
+    engine = fig.get_layout_engine()
+    try:
+        for i, fmt in enumerate(formats):
+            buf = io.BytesIO()
+            meta = {"svg": {"Date": None}, "pdf": {"CreationDate": None}}.get(fmt)
+            fig.savefig(buf, format=fmt, dpi=dpi, metadata=meta)
+            if i == 0 and engine is not None:
+                # the layout (in figure fractions) is done: later formats reuse it
+                # instead of solving the constrained layout again (half the time)
+                fig.set_layout_engine("none")
+            path = base.parent / f"{base.name}.{fmt}"
+            atomic_write_bytes(path, buf.getvalue())
+            written.append(path)
+    finally:
+        fig.set_layout_engine(engine)
     return written

@@ -29,6 +29,7 @@ import dataclasses
 import datetime as _dt
 import hashlib
 import json
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -193,7 +194,6 @@ def run_pipeline(
     ``on_stage(stage, status)`` is called with status ``"start"``, ``"done"`` or
     ``"reused"`` (the CLI draws its progress display from it).
     """
-    from . import benchmarks
     from .control._registry import CONTROLLERS, make_controller
     from .control.iddottc import theorem2_monitor
     from .data import Dataset, excite
@@ -256,15 +256,17 @@ def run_pipeline(
         spec["hidden"] = tuple(spec["hidden"])
         fit(ds, seed=config.seed, quiet=quiet, **spec).save(folder.path / "model.npz")
 
+    warmers = []
+    if need_model and not folder.fresh("model", d_model):
+        warmers = _precompile(config, plant, ref)  # compiles while the model trains
     if need_model:
         stage("model", d_model, ["model.npz"], do_model)
         model = Model.load(folder.path / "model.npz", graph=plant.graph)
     else:
         model = None
 
-    default_c = None
-    if config.plant.name is not None:
-        default_c = benchmarks.info(config.plant.name).c
+    for thread in warmers:
+        thread.join()
 
     # Phase C: one closed loop per controller, then the Theorem 2 monitor.
     metrics: dict[str, dict[str, Any]] = {}
@@ -273,9 +275,7 @@ def run_pipeline(
     d_ref = hashlib.sha256(np.ascontiguousarray(ref).tobytes()).hexdigest()[:16]
     traj_digests = []
     for i, spec in enumerate(config.controllers):
-        options = spec.options
-        if spec.kind == "iddottc" and "c" not in options and default_c is not None:
-            options["c"] = default_c
+        options = _controller_options(config, spec)
         upstream = d_model if CONTROLLERS[spec.kind][1] else _digest(plant_id)
         d_ctrl = _digest(_VERSION, "control", upstream, plant_id, spec.kind, options, d_ref,
                          config.seed)  # fmt: skip
@@ -286,8 +286,6 @@ def run_pipeline(
         def do_control(
             spec: Any = spec, options: dict = options, rel: str = rel, i: int = i
         ) -> None:
-            if spec.kind == "iddottc":
-                options = {**options, "label": spec.name}
             try:
                 ctrl = make_controller(spec.kind, model=model, plant=plant, options=options)
             except (IDDCError, TypeError, ValueError) as exc:  # a bad option's value or type
@@ -362,6 +360,62 @@ def run_pipeline(
         path=folder.path, metrics=metrics, monitors=monitors, reused=reused, redone=redone,
         seconds=time.perf_counter() - t_start, figures=figures,
     )  # fmt: skip
+
+
+def _controller_options(config: RunConfig, spec: Any) -> dict[str, Any]:
+    """The controller's keyword options: IDDOTTC gets the suite plant's suggested c
+    (unless set) and its config name as label."""
+    from . import benchmarks
+
+    options = dict(spec.options)
+    if spec.kind == "iddottc":
+        if "c" not in options and config.plant.name is not None:
+            options["c"] = benchmarks.info(config.plant.name).c
+        options["label"] = spec.name
+    return options
+
+
+def _precompile(config: RunConfig, plant: Any, ref: np.ndarray) -> list[threading.Thread]:
+    """Compile every closed loop (and the Theorem 2 monitor) in two background threads,
+    with an untrained model of the configured architecture, while the main thread
+    fits the model.
+
+    Programs depend on shapes, not values (a model is a pytree of parameter leaves),
+    so the real runs afterwards find them compiled; on two cores this hides most of
+    the compilation behind the fit. Failures here are ignored: the real stage meets
+    (and reports) them again.
+    """
+    from .control._registry import make_controller
+    from .control.iddottc import theorem2_monitor
+    from .model import Model
+    from .simulation import simulate
+
+    try:
+        model = Model.untrained(
+            plant.graph, plant.n, plant.m, u_bounds=(plant.u_lower, plant.u_upper),
+            hidden=tuple(config.model.hidden), activation=config.model.activation,
+        )  # fmt: skip
+    except IDDCError:
+        return []
+    specs = [(spec, _controller_options(config, spec)) for spec in config.controllers]
+
+    def work(group: list[tuple[Any, dict[str, Any]]]) -> None:
+        for spec, options in group:
+            try:
+                ctrl = make_controller(spec.kind, model=model, plant=plant, options=options)
+                traj = simulate(plant, ctrl, ref, config.steps, seed=config.seed)
+                if spec.kind == "iddottc" and config.monitor and traj.steps == config.steps:
+                    theorem2_monitor(plant, traj, beta=float(options.get("beta", 0.5)),
+                                     norm=str(options.get("norm", "global")))  # fmt: skip
+            except Exception:
+                pass
+
+    heavy = [s for s in specs if s[0].kind == "iddottc"]
+    light = [s for s in specs if s[0].kind != "iddottc"]
+    threads = [threading.Thread(target=work, args=(g,), daemon=True) for g in (heavy, light) if g]
+    for thread in threads:
+        thread.start()
+    return threads
 
 
 def _jsonable(obj: Any) -> Any:
