@@ -41,6 +41,7 @@ _EXPORTS: dict[str, str] = {
     "make_controller": "iddc.control._registry",
     # closed loop and results
     "simulate": "iddc.simulation",
+    "use_compilation_cache": "iddc._runtime",
     "Trajectory": "iddc.trajectory",
     "tracking_metrics": "iddc.metrics",
     # errors and status
@@ -92,6 +93,7 @@ __all__ = [
     "simulate",
     "theorem2_monitor",
     "tracking_metrics",
+    "use_compilation_cache",
 ]
 
 

@@ -43,16 +43,9 @@ JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JS
 
 def _setup_jax_cache() -> None:
     """Persistent compilation cache (first run compiles, later runs load)."""
-    import jax
+    from ._runtime import use_compilation_cache
 
-    cache = os.environ.get("IDDC_JAX_CACHE", str(Path.home() / ".cache" / "iddc" / "jax"))
-    try:
-        Path(cache).mkdir(parents=True, exist_ok=True)
-        jax.config.update("jax_compilation_cache_dir", cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
-        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    except (OSError, AttributeError):  # pragma: no cover - a read-only home
-        pass
+    use_compilation_cache()
 
 
 def _fail(exc: Exception) -> None:

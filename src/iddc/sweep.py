@@ -372,9 +372,9 @@ def _worker_setup() -> None:
     if _WORKER_READY:
         return
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
-    from .cli import _setup_jax_cache
+    from ._runtime import use_compilation_cache
 
-    _setup_jax_cache()
+    use_compilation_cache()
     _WORKER_READY = True
 
 
