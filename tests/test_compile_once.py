@@ -143,7 +143,20 @@ _CASES: dict[str, Callable[[], tuple[Any, Any, Any, int, dict[str, Any]]]] = {
     ),
     "non-finite input": lambda: (ring3(), Probe(u_value=0.1, nan_at=3), reference(), 30, {}),
     "saturating pid": lambda: (ring3(), iddc.PID(ring3()), 5.0 * reference(), 30, {}),
+    "float32 controller, float64 model": lambda: (
+        ring3(), iddc.IDDOTTC.plus(_float64_model(), dtype=jnp.float32), reference(), 30, {}
+    ),
 }
+
+
+def _float64_model() -> Any:
+    """A model whose map returns float64 from float32 inputs (a numpy float64
+    constant): the controller's float32 state widens after its first step."""
+
+    def local(y: Any, phi: Any, u: Any) -> Any:
+        return np.float64(0.5) * jnp.tanh(y) + 0.2 * phi.sum(1) + np.float64(0.9) * u
+
+    return iddc.Plant.from_local(iddc.Graph.ring(3), local, n=1, m=1, u_bounds=(-1, 1))
 
 
 @pytest.mark.parametrize("case", list(_CASES))

@@ -34,8 +34,8 @@ from .control._base import Controller, Observation
 from .plant import Plant
 
 __all__ = [
-    "CHUNK", "Carry", "can_compile", "fixed_types", "init_controller", "run", "run_chunk",
-    "start", "with_saturation", "working_dtype",
+    "CHUNK", "Carry", "can_compile", "init_controller", "run", "run_chunk", "start",
+    "widened", "with_saturation", "working_dtype",
 ]
 
 #: Steps per compiled chunk (a fixed length: one program for every horizon).
@@ -139,16 +139,29 @@ def run_chunk(
     return jax.lax.scan(body, carry, (ks, keys))
 
 
-def fixed_types(controller: Controller, carry: Carry) -> bool:
-    """Whether ``controller.step`` returns a state of the same shapes and dtypes as it
-    takes (a scan carry must); a controller whose state changes dtype after the first
-    step (e.g. float32 measurements into a float64 model) runs in the Python loop."""
-    obs = Observation(jnp.zeros((), jnp.int32), carry.y_meas, carry.valid)
-    _, out = jax.eval_shape(controller.step, carry.state, obs)
-    same = jax.tree_util.tree_map(
-        lambda a, b: a.shape == b.shape and a.dtype == b.dtype, carry.state, out
-    )
-    return all(jax.tree_util.tree_leaves(same))
+def widened(controller: Controller, state: Any, obs: Observation) -> Any | None:
+    """``state`` with every leaf widened to the dtype ``controller.step`` returns it in,
+    repeated to a fixed point (exact: widening casts lose nothing); None when there is
+    none (a state whose shapes change from step to step).
+
+    A loop carry keeps its types, while a controller may take float32 measurements into
+    a float64 model and return a float64 state from a float32 one. Both loops step from
+    the widened state, so they agree bitwise.
+    """
+    for _ in range(4):
+        _, out = jax.eval_shape(controller.step, state, obs)
+        if jax.tree_util.tree_structure(out) != jax.tree_util.tree_structure(state):
+            return None
+        pairs = list(zip(jax.tree_util.tree_leaves(state), jax.tree_util.tree_leaves(out),
+                         strict=True))  # fmt: skip
+        if any(np.shape(a) != b.shape for a, b in pairs):
+            return None
+        if all(a.dtype == b.dtype for a, b in pairs):
+            return state
+        state = jax.tree_util.tree_map(
+            lambda a, b: a.astype(jnp.promote_types(a.dtype, b.dtype)), state, out
+        )
+    return None
 
 
 def _scan_jaxpr(jaxpr: Any) -> bool:
@@ -201,7 +214,7 @@ def run(
     bar: Any,
 ) -> tuple[Any, ...]:  # fmt: skip
     """The closed loop as compiled chunks of ``lax.scan`` (the module docstring); None when
-    the controller's state is no fixed type (the Python loop then runs)."""
+    the controller's state has no fixed shape (the Python loop then runs)."""
     L = CHUNK
     n_chunks = -(-steps // L)
     ks = np.arange(n_chunks * L, dtype=np.int32)
@@ -211,10 +224,10 @@ def run(
     carry, y0_meas, held0 = start(
         plant, controller, jnp.asarray(ref, dtype), jnp.asarray(Y, dtype), keys[0]
     )
-    if not fixed_types(controller, carry):
-        if bar is not None:
-            bar[0].reset(bar[1])
-        return None  # the state changes dtype from step to step: no scan carry
+    state = widened(controller, carry.state, Observation(ks[0], carry.y_meas, carry.valid))
+    if state is None:
+        return None  # the state changes shape from step to step: no scan carry
+    carry = carry._replace(state=state)
     chunks: list[dict[str, Any]] = []
     status, message, T = Status.SUCCESS, Status.SUCCESS.message, steps
     steps_a, change_a = jnp.asarray(steps, jnp.int32), jnp.asarray(min(change_at, 2**31 - 1))

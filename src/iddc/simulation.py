@@ -36,18 +36,12 @@ def _controller_step(
     differently. Compiled in the same context, the step-by-step loop and the scan
     give the same numbers bitwise.
     """
-    # a state that changes dtype (float32 measurements into a float64 model) is widened
-    # to its fixed point first (exact), since a loop carry keeps its types
-    for _ in range(4):
-        u0, s0 = jax.eval_shape(controller.step, state, obs)
-        wider = jax.tree_util.tree_map(
-            lambda a, b: a.astype(jnp.promote_types(a.dtype, b.dtype)), state, s0
-        )
-        if all(a.dtype == b.dtype for a, b in zip(
-            jax.tree_util.tree_leaves(state), jax.tree_util.tree_leaves(wider), strict=True
-        )):  # fmt: skip
-            break
-        state = wider
+    wide = _rollout.widened(controller, state, obs)
+    if wide is None:  # a state without fixed shapes: no loop carry, a plain step
+        u, new = controller.step(state, obs)
+        return u, new, controller.diagnostics(new)
+    state = wide
+    u0 = jax.eval_shape(controller.step, state, obs)[0]
     u0 = jnp.zeros(u0.shape, u0.dtype)
 
     def body(carry: tuple[jax.Array, Any, jax.Array]) -> tuple[jax.Array, Any, jax.Array]:
