@@ -34,8 +34,19 @@ from .control._base import Controller, Observation
 from .plant import Plant
 
 __all__ = [
-    "CHUNK", "Carry", "can_compile", "init_controller", "run", "run_chunk", "start",
-    "widened", "with_saturation", "working_dtype",
+    "CHUNK",
+    "Carry",
+    "beyond_bound",
+    "can_compile",
+    "init_controller",
+    "nonfinite_input",
+    "nonfinite_output",
+    "run",
+    "run_chunk",
+    "start",
+    "widened",
+    "with_saturation",
+    "working_dtype",
 ]
 
 #: Steps per compiled chunk (a fixed length: one program for every horizon).
@@ -254,25 +265,13 @@ def run(
     }
     if code == NONFINITE_INPUT and k_stop <= k_over:
         T = k_stop
-        u = np.asarray(host["u"][T], float)
-        status, message = Status.NONFINITE_INPUT, (
-            f"{Status.NONFINITE_INPUT.message} (step {T}, agents "
-            f"{np.flatnonzero(~np.all(np.isfinite(u), axis=1)).tolist()})"
-        )
+        status, message = nonfinite_input(T, np.asarray(host["u"][T], float))
     elif code == NONFINITE_OUTPUT and k_stop <= k_over:
         T = k_stop + 1
-        finite = np.all(np.isfinite(Ys_all[k_stop]), axis=1)
-        status, message = Status.DIVERGED, (
-            f"{Status.DIVERGED.message} (step {T}: the outputs of agents "
-            f"{np.flatnonzero(~finite).tolist()} are not finite)"
-        )
+        status, message = nonfinite_output(T, Ys_all[k_stop])
     elif k_over < steps:
         T = k_over + 1
-        err = np.abs(Ys_all[k_over] - ref[T])
-        status, message = Status.DIVERGED, (
-            f"{Status.DIVERGED.message} (step {T}: max |e| = {err.max():.3g} > "
-            f"{divergence_bound:.3g})"
-        )
+        status, message = beyond_bound(T, np.abs(Ys_all[k_over] - ref[T]), divergence_bound)
     u_raw = np.asarray(host["u"][:T], float)
     u_applied = np.clip(u_raw, plant.u_lower, plant.u_upper)
     diagnostics = with_saturation(
@@ -284,6 +283,28 @@ def run(
     if status == Status.DIVERGED:  # stopped right after a plant step: measure once more
         Yms[T], held[T] = Ys[T], False
     return Ys, Yms, u_applied, held, diagnostics, status, message
+
+
+def nonfinite_input(k: int, u: np.ndarray) -> tuple[Status, str]:
+    """The status and message of a run stopped by a non-finite input U(k)."""
+    bad = np.flatnonzero(~np.all(np.isfinite(u), axis=1)).tolist()
+    return Status.NONFINITE_INPUT, f"{Status.NONFINITE_INPUT.message} (step {k}, agents {bad})"
+
+
+def nonfinite_output(k: int, Y: np.ndarray) -> tuple[Status, str]:
+    """The status and message of a run stopped by a non-finite plant output Y(k)."""
+    bad = np.flatnonzero(~np.all(np.isfinite(Y), axis=1)).tolist()
+    return Status.DIVERGED, (
+        f"{Status.DIVERGED.message} (step {k}: the outputs of agents {bad} are not finite)"
+    )
+
+
+def beyond_bound(k: int, err: np.ndarray, bound: float) -> tuple[Status, str]:
+    """The status and message of a run stopped by an error ``err`` = |E(k)| beyond
+    ``divergence_bound``."""
+    return Status.DIVERGED, (
+        f"{Status.DIVERGED.message} (step {k}: max |e| = {err.max():.3g} > {bound:.3g})"
+    )
 
 
 def with_saturation(

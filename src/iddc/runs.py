@@ -303,10 +303,7 @@ def run_pipeline(
             d_mon = _digest(_VERSION, "monitor", d_ctrl)
 
             def do_monitor(traj: Any = traj, options: dict = options, mrel: str = mrel) -> None:
-                rep = theorem2_monitor(
-                    plant, traj, beta=float(options.get("beta", 0.5)),
-                    norm=str(options.get("norm", "global")),
-                )  # fmt: skip
+                rep = theorem2_monitor(plant, traj, **_monitor_options(options))
                 atomic_write_text(folder.path / mrel, json.dumps(rep.to_dict()))
 
             stage(f"monitor:{spec.name}", d_mon, [mrel], do_monitor)
@@ -375,6 +372,11 @@ def _controller_options(config: RunConfig, spec: Any) -> dict[str, Any]:
     return options
 
 
+def _monitor_options(options: dict[str, Any]) -> dict[str, Any]:
+    """The Theorem 2 monitor's β and norm for an IDDOTTC run with these options."""
+    return {"beta": float(options.get("beta", 0.5)), "norm": str(options.get("norm", "global"))}
+
+
 def _precompile(config: RunConfig, plant: Any, ref: np.ndarray) -> list[threading.Thread]:
     """Compile every closed loop (and the Theorem 2 monitor) in two background threads,
     with an untrained model of the configured architecture, while the main thread
@@ -405,8 +407,7 @@ def _precompile(config: RunConfig, plant: Any, ref: np.ndarray) -> list[threadin
                 ctrl = make_controller(spec.kind, model=model, plant=plant, options=options)
                 traj = simulate(plant, ctrl, ref, config.steps, seed=config.seed)
                 if spec.kind == "iddottc" and config.monitor and traj.steps == config.steps:
-                    theorem2_monitor(plant, traj, beta=float(options.get("beta", 0.5)),
-                                     norm=str(options.get("norm", "global")))  # fmt: skip
+                    theorem2_monitor(plant, traj, **_monitor_options(options))
             except Exception:
                 pass
 

@@ -310,13 +310,7 @@ def _run_loop(
         u, state, diag = _controller_step(controller, state, obs, jnp.asarray(1, jnp.int32))
         u = np.asarray(u, float)
         if not np.all(np.isfinite(u)):
-            status, message = (
-                Status.NONFINITE_INPUT,
-                (
-                    f"{Status.NONFINITE_INPUT.message} (step {k}, agents "
-                    f"{np.flatnonzero(~np.all(np.isfinite(u), axis=1)).tolist()})"
-                ),
-            )
+            status, message = _rollout.nonfinite_input(k, u)
             break
         try:
             active = changed if k >= change_at else plant
@@ -336,19 +330,11 @@ def _run_loop(
             bar[0].update(bar[1], advance=1)
         finite = np.all(np.isfinite(Y_next), axis=1)
         if not finite.all():
-            status = Status.DIVERGED
-            message = (
-                f"{Status.DIVERGED.message} (step {k + 1}: the outputs of agents "
-                f"{np.flatnonzero(~finite).tolist()} are not finite)"
-            )
+            status, message = _rollout.nonfinite_output(k + 1, Y_next)
             break
         err = np.abs(Y_next - ref[k + 1])
         if err.max() > divergence_bound:
-            status = Status.DIVERGED
-            message = (
-                f"{Status.DIVERGED.message} (step {k + 1}: max |e| = {err.max():.3g} > "
-                f"{divergence_bound:.3g})"
-            )
+            status, message = _rollout.beyond_bound(k + 1, err, divergence_bound)
             break
     T = len(Us)
     Ys = Ys[: T + 1]

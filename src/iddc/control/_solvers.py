@@ -38,6 +38,7 @@ __all__ = [
     "input_jacobian",
     "interpolated_root_or_min",
     "invert_local",
+    "value_and_input_jacobian",
     "with_dtype",
 ]
 
@@ -52,15 +53,22 @@ def with_dtype(fn: LocalFn, dtype: jnp.dtype) -> LocalFn:
     return cast
 
 
+def value_and_input_jacobian(
+    fn: LocalFn, y: jax.Array, phi: jax.Array, u: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """``fn(y, φ, u)`` (N, n) and ``∂f_i/∂u_i`` (N, n, m) for every agent: m
+    forward-mode tangents vmapped around one JVP, so the primal is evaluated once."""
+    eye = jnp.eye(u.shape[1], dtype=u.dtype)
+
+    def col(e: jax.Array) -> tuple[jax.Array, jax.Array]:
+        return jax.jvp(lambda uu: fn(y, phi, uu), (u,), (jnp.broadcast_to(e, u.shape),))
+
+    return jax.vmap(col, out_axes=(None, -1))(eye)
+
+
 def input_jacobian(fn: LocalFn, y: jax.Array, phi: jax.Array, u: jax.Array) -> jax.Array:
     """``∂f_i/∂u_i`` for every agent, (N, n, m), by m forward-mode passes."""
-    m = u.shape[1]
-    eye = jnp.eye(m, dtype=u.dtype)
-
-    def col(e: jax.Array) -> jax.Array:
-        return jax.jvp(lambda uu: fn(y, phi, uu), (u,), (jnp.broadcast_to(e, u.shape),))[1]
-
-    return jnp.moveaxis(jax.vmap(col)(eye), 0, -1)
+    return value_and_input_jacobian(fn, y, phi, u)[1]
 
 
 def _lm(
@@ -92,7 +100,8 @@ def _lm(
 
     def body(carry: tuple[jax.Array, ...]) -> tuple:
         i, u, c, mu = carry
-        r, J = _residual_and_jacobian(fn, y, phi, target, u)  # (N, n), (N, n, m)
+        f, J = value_and_input_jacobian(fn, y, phi, u)  # (N, n), (N, n, m)
+        r = target - f
         JtJ = jnp.einsum("inm,inp->imp", J, J)
         Jtr = jnp.einsum("inm,in->im", J, r)
         scale = jnp.trace(JtJ, axis1=1, axis2=2)[:, None, None] / m + 1e-12
@@ -112,20 +121,6 @@ def _lm(
     start = (jnp.zeros((), jnp.int32), u0, cost(u0), mu0)
     _, u, c, _ = jax.lax.while_loop(unfinished, body, start)
     return u, c
-
-
-def _residual_and_jacobian(
-    fn: LocalFn, y: jax.Array, phi: jax.Array, target: jax.Array, u: jax.Array
-) -> tuple[jax.Array, jax.Array]:
-    """``target − fn(u)`` and ``∂fn/∂u`` (N, n, m) in one pass: the m tangents are
-    vmapped around one JVP, so the primal is evaluated once."""
-    eye = jnp.eye(u.shape[1], dtype=u.dtype)
-
-    def tangent(e: jax.Array) -> tuple[jax.Array, jax.Array]:
-        return jax.jvp(lambda uu: fn(y, phi, uu), (u,), (jnp.broadcast_to(e, u.shape),))
-
-    f, J = jax.vmap(tangent, out_axes=(None, -1))(eye)
-    return target - f, J
 
 
 def _tolerance(target: jax.Array, epsilons: float) -> jax.Array:
