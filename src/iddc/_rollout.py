@@ -68,9 +68,20 @@ class Carry(NamedTuple):
     stop: jax.Array
 
 
-@eqx.filter_jit
 def init_controller(controller: Controller, reference: jax.Array, y0: jax.Array) -> Any:
-    """``controller.init`` compiled once per controller structure (both loops use it)."""
+    """``controller.init``, compiled once per controller structure (both loops use it).
+
+    A controller whose ``init`` is built of compiled programs of its own
+    (``compiled_init``) is called as it is, so that its programs are shared with
+    other controllers instead of being inlined into one program per controller.
+    """
+    if type(controller).compiled_init:
+        return controller.init(reference, y0)
+    return _init(controller, reference, y0)
+
+
+@eqx.filter_jit
+def _init(controller: Controller, reference: jax.Array, y0: jax.Array) -> Any:
     return controller.init(reference, y0)
 
 
@@ -80,15 +91,21 @@ def _hold(y: jax.Array, last: jax.Array) -> tuple[jax.Array, jax.Array]:
 
 
 @eqx.filter_jit
+def _first_measurement(plant: Plant, Y0: jax.Array, key_data: jax.Array) -> tuple[jax.Array, ...]:
+    y, valid = _hold(plant.measure(Y0, jax.random.wrap_key_data(key_data)), Y0)
+    return y, valid, ~valid
+
+
 def start(
     plant: Plant, controller: Controller, reference: jax.Array, Y0: jax.Array, key: jax.Array
 ) -> tuple[Carry, jax.Array, jax.Array]:
-    """Measure y(0) (the preset Y(0) stands in for lost values) and initialise the
-    controller; returns the first carry, y(0) as measured (held) and the held flags."""
-    y, valid = _hold(plant.measure(Y0, key), Y0)
-    state = controller.init(reference, y)
-    zero = jnp.zeros((), jnp.int32)
-    return Carry(Y0, y, valid, state, zero, zero), y, ~valid
+    """Measure y(0) (the preset Y(0) stands in for lost values; ``key`` is raw key
+    data) and initialise the controller; returns the first carry, y(0) as measured
+    (held) and the held flags."""
+    y, valid, held = _first_measurement(plant, Y0, key)
+    state = init_controller(controller, reference, y)
+    zero = jnp.asarray(np.int32(0))  # a transfer, not a compiled op
+    return Carry(Y0, y, valid, state, zero, zero), y, held
 
 
 @eqx.filter_jit
@@ -97,7 +114,8 @@ def run_chunk(
     ks: jax.Array, keys: jax.Array, steps: jax.Array, change_at: jax.Array,
 ) -> tuple[Carry, dict[str, Any]]:  # fmt: skip
     """``len(ks)`` closed-loop steps from ``carry``; steps k ≥ ``steps`` or after a
-    stop leave the carry unchanged. ``keys[j]`` is the noise key of y(ks[j] + 1).
+    stop leave the carry unchanged. ``keys[j]`` (raw key data) is the noise key of
+    y(ks[j] + 1).
 
     Returns the last carry and, per step, the controller's input ``u`` (unclipped),
     the plant output ``Y`` = Y(k+1), the held measurement ``y`` = y(k+1) with its
@@ -147,7 +165,7 @@ def run_chunk(
         )
         return new, {"u": u, "Y": Y_next, "y": y, "held": ~valid, "diag": diag}
 
-    return jax.lax.scan(body, carry, (ks, keys))
+    return jax.lax.scan(body, carry, (ks, jax.random.wrap_key_data(keys)))
 
 
 def widened(controller: Controller, state: Any, obs: Observation) -> Any | None:
@@ -229,11 +247,13 @@ def run(
     L = CHUNK
     n_chunks = -(-steps // L)
     ks = np.arange(n_chunks * L, dtype=np.int32)
-    # y(k + 1)'s key at step k; the padding steps (masked) reuse the last key
-    step_keys = keys[np.minimum(ks + 1, steps)]
+    # y(k + 1)'s key at step k; the padding steps (masked) reuse the last key (indexed
+    # as raw data on the host: no compiled gather per horizon)
+    raw = np.asarray(jax.random.key_data(keys))
+    step_keys = raw[np.minimum(ks + 1, steps)]
     other = None if changed is plant else changed
     carry, y0_meas, held0 = start(
-        plant, controller, jnp.asarray(ref, dtype), jnp.asarray(Y, dtype), keys[0]
+        plant, controller, jnp.asarray(ref, dtype), jnp.asarray(Y, dtype), raw[0]
     )
     state = widened(controller, carry.state, Observation(ks[0], carry.y_meas, carry.valid))
     if state is None:
@@ -245,7 +265,7 @@ def run(
     for c in range(n_chunks):
         sl = slice(c * L, (c + 1) * L)
         carry, out = run_chunk(
-            plant, other, controller, carry, jnp.asarray(ks[sl]), step_keys[sl], steps_a, change_a
+            plant, other, controller, carry, ks[sl], step_keys[sl], steps_a, change_a
         )
         chunks.append(out)
         if bar is not None:

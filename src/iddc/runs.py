@@ -412,7 +412,11 @@ def _precompile(config: RunConfig, plant: Any, ref: np.ndarray) -> list[threadin
                 pass
 
     heavy = [s for s in specs if s[0].kind == "iddottc"]
-    light = [s for s in specs if s[0].kind != "iddottc"]
+    # the feed-forward law runs IDDOTTC's program for Û*: compiled last, so that the
+    # heavy thread has compiled that program by then (two threads compiling one
+    # program both pay for it)
+    light = sorted((s for s in specs if s[0].kind != "iddottc"),
+                   key=lambda s: s[0].kind == "feedforward")  # fmt: skip
     threads = [threading.Thread(target=work, args=(g,), daemon=True) for g in (heavy, light) if g]
     for thread in threads:
         thread.start()

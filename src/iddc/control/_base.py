@@ -20,7 +20,7 @@ monitor quantities, flags).
 from __future__ import annotations
 
 import abc
-from typing import Any, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import equinox as eqx
 import jax
@@ -44,6 +44,11 @@ class Observation(NamedTuple):
 
 class Controller(eqx.Module):
     """Abstract controller: ``init(reference, y0) -> state``, ``step(state, obs)``."""
+
+    #: True when ``init`` is built of compiled programs of its own: the runner then
+    #: calls it as it is instead of compiling it whole, so that controllers sharing
+    #: such a program (Û* (32) of one model) share its compilation too.
+    compiled_init: ClassVar[bool] = False
 
     @property
     @abc.abstractmethod

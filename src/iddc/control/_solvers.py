@@ -71,37 +71,45 @@ def input_jacobian(fn: LocalFn, y: jax.Array, phi: jax.Array, u: jax.Array) -> j
     return value_and_input_jacobian(fn, y, phi, u)[1]
 
 
-def _lm(
+def _lm_starts(
     fn: LocalFn,
     y: jax.Array,
     phi: jax.Array,
     target: jax.Array,
-    u0: jax.Array,
+    starts: jax.Array,
     lo: jax.Array,
     hi: jax.Array,
     iterations: int,
+    warm: bool,
 ) -> tuple[jax.Array, jax.Array]:
-    """Projected Levenberg–Marquardt from one start; returns (u, cost) per agent.
+    """Projected Levenberg–Marquardt from each of ``starts`` (S, N, m) in turn, in one
+    ``while_loop``; returns the lowest-cost (u, cost) per agent (the earlier start on
+    ties).
 
-    Stops early once every agent's residual is at the dtype's rounding level
-    (``_CONVERGED``), after at most ``iterations`` iterations.
+    A start stops once every agent's residual is at the dtype's rounding level
+    (``_CONVERGED``), after at most ``iterations`` iterations. With ``warm`` the first
+    start is a warm start, and when it has reached every agent's target (``_REACHED``)
+    the other starts are skipped. One loop body serves every start (the starts run
+    one after the other, not vmapped side by side), so a program holds one copy of
+    the solver: half the compilation of a warm solve plus a vmapped multi-start.
     """
-    m = u0.shape[1]
-    eye = jnp.eye(m, dtype=u0.dtype)
+    n_starts, m = starts.shape[0], starts.shape[2]
+    eye = jnp.eye(m, dtype=starts.dtype)
+    starts = jnp.clip(starts, lo, hi)
+    tol = _tolerance(target, _CONVERGED)
+    reached = _tolerance(target, _REACHED)
+    mu0 = jnp.full(starts.shape[1:2], 1e-3, dtype=starts.dtype)
+    inf = jnp.full(starts.shape[1:2], jnp.inf, dtype=starts.dtype)
 
     def cost(u: jax.Array) -> jax.Array:
         r = target - fn(y, phi, u)
         return jnp.sum(r * r, axis=1)
 
-    tol = _tolerance(target, _CONVERGED)
-
-    def unfinished(carry: tuple[jax.Array, ...]) -> jax.Array:
-        return (carry[0] < iterations) & jnp.any(carry[2] > tol)
-
     def body(carry: tuple[jax.Array, ...]) -> tuple:
-        i, u, c, mu = carry
+        i, s, u, c, mu, best_u, best_c = carry
         f, J = value_and_input_jacobian(fn, y, phi, u)  # (N, n), (N, n, m)
         r = target - f
+        c = jnp.where(jnp.isinf(c), jnp.sum(r * r, axis=1), c)  # a fresh start's cost
         JtJ = jnp.einsum("inm,inp->imp", J, J)
         Jtr = jnp.einsum("inm,in->im", J, r)
         scale = jnp.trace(JtJ, axis1=1, axis2=2)[:, None, None] / m + 1e-12
@@ -112,15 +120,27 @@ def _lm(
         better = c_new < c
         u = jnp.where(better[:, None], u_new, u)
         c = jnp.where(better, c_new, c)
-        mu = jnp.where(better, mu * 0.3, mu * 4.0)
-        mu = jnp.clip(mu, 1e-9, 1e9)
-        return i + 1, u, c, mu
+        mu = jnp.clip(jnp.where(better, mu * 0.3, mu * 4.0), 1e-9, 1e9)
+        i = i + 1
+        # this start is done: keep what beats the earlier starts, go on to the next
+        done = (i >= iterations) | ~jnp.any(c > tol)
+        improve = done & (c < best_c)
+        best_u = jnp.where(improve[:, None], u, best_u)
+        best_c = jnp.where(improve, c, best_c)
+        skip = warm & (s == 0) & ~jnp.any(c > reached)
+        s = jnp.where(done, jnp.where(skip, n_starts, s + 1), s)
+        nxt = jax.lax.dynamic_index_in_dim(starts, jnp.minimum(s, n_starts - 1), keepdims=False)
+        u = jnp.where(done, nxt, u)
+        c = jnp.where(done, inf, c)
+        mu = jnp.where(done, mu0, mu)
+        i = jnp.where(done, 0, i)
+        return i, s, u, c, mu, best_u, best_c
 
-    u0 = jnp.clip(u0, lo, hi)
-    mu0 = jnp.full(u0.shape[:1], 1e-3, dtype=u0.dtype)
-    start = (jnp.zeros((), jnp.int32), u0, cost(u0), mu0)
-    _, u, c, _ = jax.lax.while_loop(unfinished, body, start)
-    return u, c
+    zero = jnp.zeros((), jnp.int32)
+    carry = (zero, zero, starts[0], inf, mu0, starts[0], inf)
+    *_, best_u, best_c = jax.lax.while_loop(lambda cr: cr[1] < n_starts, body, carry)
+    # no start gave a finite cost (a model that returns NaN there): say so with NaN
+    return best_u, jnp.where(jnp.isinf(best_c), jnp.nan, best_c)
 
 
 def _tolerance(target: jax.Array, epsilons: float) -> jax.Array:
@@ -178,25 +198,10 @@ def invert_local(
     target = jnp.asarray(target, y.dtype)
     fn = with_dtype(fn, y.dtype)
     starts = [jnp.zeros_like(lo), 0.5 * (lo + hi), lo + 0.2 * (hi - lo), lo + 0.8 * (hi - lo)]
-
-    def multi_start(first: tuple[jax.Array, jax.Array] | None) -> tuple[jax.Array, jax.Array]:
-        us, cs = jax.vmap(lambda u0: _lm(fn, y, phi, target, u0, lo, hi, iterations))(
-            jnp.stack(starts)
-        )
-        if first is not None:  # the warm start's solution comes first (wins ties)
-            us, cs = jnp.concatenate([first[0][None], us]), jnp.concatenate([first[1][None], cs])
-        best = jnp.argmin(cs, axis=0)  # (N,)
-        u = jnp.take_along_axis(us, best[None, :, None], axis=0)[0]
-        c = jnp.take_along_axis(cs, best[None, :], axis=0)[0]
-        return u, c
-
-    if u_warm is None:
-        return multi_start(None)
-    # the warm start alone where it reaches the target (a smooth reference: nearly
-    # always); the other starts only when some agent's warm solve did not converge
-    warm = _lm(fn, y, phi, target, jnp.asarray(u_warm, y.dtype), lo, hi, iterations)
-    return jax.lax.cond(
-        jnp.any(warm[1] > _tolerance(target, _REACHED)), lambda: multi_start(warm), lambda: warm
+    if u_warm is not None:  # the warm start's solution comes first (wins ties)
+        starts.insert(0, jnp.asarray(u_warm, y.dtype))
+    return _lm_starts(
+        fn, y, phi, target, jnp.stack(starts), lo, hi, iterations, warm=u_warm is not None
     )
 
 

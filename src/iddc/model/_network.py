@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Callable, Sequence
+from functools import partial
 from typing import Any
 
 import jax
@@ -54,9 +55,7 @@ def regressor_mask(graph: Any, n: int, m: int) -> np.ndarray:
     """(N, p) bool: True on the real regressor columns ``[y_i; φ_i (real slots); u_i]``."""
     n_agents = graph.n_agents
     phi = np.repeat(np.asarray(graph.neighbour_mask, bool), n, axis=1)
-    return np.concatenate(
-        [np.ones((n_agents, n), bool), phi, np.ones((n_agents, m), bool)], axis=1
-    )
+    return np.concatenate([np.ones((n_agents, n), bool), phi, np.ones((n_agents, m), bool)], axis=1)
 
 
 def init_params(
@@ -144,6 +143,7 @@ def _dense_t_bwd(res: tuple, g: jax.Array) -> tuple[jax.Array, jax.Array, jax.Ar
 _dense_t.defvjp(_dense_t_fwd, _dense_t_bwd)
 
 
+@jax.jit
 def transposed_kernels(params: Params) -> tuple[jax.Array, ...]:
     """The hidden kernels in the transposed layout ``(N, fan_out, fan_in)``, copied:
     what :func:`agent_fhat` takes as ``kernels_t`` for fast reverse-mode passes."""
@@ -155,6 +155,7 @@ def _normalised_origin(x_mean: jax.Array, x_scale: jax.Array, mask: jax.Array) -
     return jnp.where(mask, -x_mean / x_scale, 0.0)[None]
 
 
+@partial(jax.jit, static_argnames="activation")
 def origin_outputs(
     params: Params, x_mean: jax.Array, x_scale: jax.Array, mask: jax.Array, activation: str
 ) -> jax.Array:
@@ -183,9 +184,7 @@ def _z(
     return h @ params_i["out"]["w"].T + v @ params_i["linear"].T
 
 
-def agent_scaled(
-    params_i: Params, v: jax.Array, v0: jax.Array, activation: str
-) -> jax.Array:
+def agent_scaled(params_i: Params, v: jax.Array, v0: jax.Array, activation: str) -> jax.Array:
     """``z(v) - z(v0)`` for one agent: v (B, p) normalised regressors, v0 (p,) the
     normalised origin. This is ``f̂_i / s_i`` (the training target is ``y⁺ / s_i``)."""
     z = _z(params_i, jnp.concatenate([v, v0[None]], axis=0), ACTIVATIONS[activation])

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from .._base import Controller, Observation
-from ..iddottc._reference_input import reference_input
+from ..iddottc._reference_input import reference_input_of
 from ._checks import check_iterations, check_model, check_reference, input_box, saturation_flags
 
 __all__ = ["FeedForward", "FeedForwardState"]
@@ -79,6 +79,8 @@ class FeedForward(Controller):
     [0.1, 0.1, 0.1]
     """
 
+    compiled_init = True  # Û* in its own program, shared with IDDOTTC
+
     model: Any
     iterations: int = eqx.field(static=True)
     u_lower: jax.Array
@@ -106,10 +108,10 @@ class FeedForward(Controller):
             reference, y0, self.model.graph.n_agents, self.model.n, "FeedForward"
         )
         g = self.model.graph
-        u_star, cost = reference_input(
-            lambda y, phi, u: self.model.local(y, phi, u).astype(ref.dtype), ref,
-            self.u_lower, self.u_upper, jnp.asarray(g.neighbour_index),
-            jnp.asarray(g.neighbour_mask), iterations=self.iterations,
+        lo, hi = (jnp.asarray(b, ref.dtype) for b in (self.u_lower, self.u_upper))
+        u_star, cost = reference_input_of(
+            self.model, ref, lo, hi, jnp.asarray(g.neighbour_index),
+            jnp.asarray(g.neighbour_mask), self.iterations,
         )  # fmt: skip
         return FeedForwardState(u_star, cost, u_star[0], jnp.zeros((), jnp.int32))
 

@@ -63,7 +63,7 @@ from ._mean_value import (
     rows_at_alpha,
     search_alpha,
 )
-from ._reference_input import reference_input
+from ._reference_input import reference_input_of
 
 __all__ = ["IDDOTTC", "IDDOTTCState"]
 
@@ -181,6 +181,8 @@ class IDDOTTC(Controller):
     'iddottc'
     """
 
+    compiled_init = True  # Û* in its own program, shared with FeedForward
+
     model: Any
     beta: jax.Array
     c: jax.Array
@@ -289,8 +291,8 @@ class IDDOTTC(Controller):
         self.model = model
         self.beta = hyper(beta_v)
         self.dtype = jnp.dtype(dtype or getattr(model, "dtype", None) or jnp.float32)
-        self.c = jnp.asarray(c_arr, self.dtype)
-        self.eps = jnp.asarray(eps_arr, self.dtype)
+        self.c = jnp.asarray(c_arr.astype(self.dtype))  # cast on the host: no compiled op
+        self.eps = jnp.asarray(eps_arr.astype(self.dtype))
         self.feedback = feedback
         self.norm = norm
         self.alpha_grid = int(alpha_grid)
@@ -313,9 +315,9 @@ class IDDOTTC(Controller):
         self._mask = jnp.asarray(graph.neighbour_mask)
         self._support = jnp.asarray(graph.support_index)
         self._smask = jnp.asarray(graph.support_mask)
-        self._degrees = jnp.asarray(graph.in_degrees, dt)
-        self._lo = jnp.asarray(np.asarray(model.u_lower, dtype=float), dt)
-        self._hi = jnp.asarray(np.asarray(model.u_upper, dtype=float), dt)
+        self._degrees = jnp.asarray(np.asarray(graph.in_degrees).astype(dt))
+        self._lo = jnp.asarray(np.asarray(model.u_lower, dtype=float).astype(dt))
+        self._hi = jnp.asarray(np.asarray(model.u_upper, dtype=float).astype(dt))
 
         # a learned model's hidden kernels, transposed once, for the reverse-mode pass
         # (recomputed in the step when SGD adapts them)
@@ -425,11 +427,16 @@ class IDDOTTC(Controller):
         )
 
     def init(self, reference: Any, y0: Any) -> IDDOTTCState:
+        ref = jnp.asarray(reference, self.dtype)
+        # Û* (32) in a program of its own, shared with every controller of this model
+        u_star = reference_input_of(
+            self.model, ref, self._lo, self._hi, self._index, self._mask, self.iterations
+        )[0]
+        return _initial_state(self, ref, jnp.asarray(y0, self.dtype), u_star)
+
+    def _state0(self, ref: jax.Array, y0: jax.Array, u_star: jax.Array) -> IDDOTTCState:
         dt = self.dtype
-        ref = jnp.asarray(reference, dt)
-        y0 = jnp.asarray(y0, dt)
         support = self._support
-        u_star = _reference_input_jit(self, ref)
         n_agents, n = y0.shape
         m, s = self.model.m, support.shape[1]
         b0 = self.initial_gain()
@@ -566,9 +573,7 @@ class IDDOTTC(Controller):
 
         # III-D: freeze B_i while the last measured ‖e_i‖ < ε_i (k − 1 ≥ 2).
         e_norm_prev = jnp.linalg.norm(state.e_prev, axis=1)
-        b_new, frozen = freeze_gain(
-            b_new, state.b_prev, e_norm_prev, self.eps, k >= 3
-        )
+        b_new, frozen = freeze_gain(b_new, state.b_prev, e_norm_prev, self.eps, k >= 3)
         designing = k >= 2
         b = jnp.where(designing, b_new, self.initial_gain())
         g_check = jnp.where(designing, g_check, jnp.zeros_like(g_check))
@@ -668,7 +673,6 @@ def _real_array(v: Any, shape: tuple[int, ...]) -> np.ndarray | None:
 
 
 @eqx.filter_jit
-def _reference_input_jit(ctrl: IDDOTTC, ref: jax.Array) -> jax.Array:
-    """(32) for the whole horizon, compiled once per controller structure."""
-    index, mask, _, _, lo, hi = ctrl._arrays()
-    return reference_input(ctrl.local, ref, lo, hi, index, mask, iterations=ctrl.iterations)[0]
+def _initial_state(ctrl: IDDOTTC, ref: jax.Array, y0: jax.Array, u_star: jax.Array) -> Any:
+    """The state at k = 0 around a computed Û*, compiled once per controller structure."""
+    return ctrl._state0(ref, y0, u_star)

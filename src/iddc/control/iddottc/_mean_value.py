@@ -60,6 +60,16 @@ class Regressor(NamedTuple):
             self.u + t[:, None] * (other.u - self.u),
         )
 
+    def lerp_many(self, other: Regressor, ts: jax.Array) -> Regressor:
+        """``self + t (other − self)`` for every t of ``ts`` (G,), stacked along a new
+        leading axis: one broadcast, the same values as G calls of :meth:`lerp`."""
+
+        def one(a: jax.Array, b: jax.Array) -> jax.Array:
+            t = ts.reshape((-1,) + (1,) * a.ndim)
+            return a[None] + t * (b - a)[None]
+
+        return Regressor(*(one(a, b) for a, b in zip(self, other, strict=True)))
+
     @staticmethod
     def stack(points: list[Regressor]) -> Regressor:
         """Points (each with leading axis N) stacked along a new leading axis, for one
@@ -146,9 +156,9 @@ def residuals_at_nodes(
 
     Returns ``(h (G, N, n), f̂(x) (N, n))``.
     """
-    n_agents = x.y.shape[0]
-    pts = [x_star.lerp(x, jnp.full((n_agents,), a, x.y.dtype)) for a in nodes] + [x]
-    value, tangent = jax.vmap(lambda z: jax.jvp(fn, tuple(z), tuple(d)))(Regressor.stack(pts))
+    at_nodes = x_star.lerp_many(x, jnp.asarray(nodes, x.y.dtype))
+    pts = Regressor(*(jnp.concatenate([a, b[None]]) for a, b in zip(at_nodes, x, strict=True)))
+    value, tangent = jax.vmap(lambda z: jax.jvp(fn, tuple(z), tuple(d)))(pts)
     return tangent[:-1], value[-1]
 
 
@@ -231,6 +241,4 @@ def estimate_g_hat(
     alpha : (N, n) α̂(k); g_hat : (N, S, n, n) Ĝ(k); residual : (N, n) at α̂.
     """
     d = g_hat_tangent(error, gain, support, smask, index, mask)
-    return estimate_g_hat_rows(
-        fn, x_star, x, d, gain, target_error, mask, grid=grid, refine=refine
-    )
+    return estimate_g_hat_rows(fn, x_star, x, d, gain, target_error, mask, grid=grid, refine=refine)

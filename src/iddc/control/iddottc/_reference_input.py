@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+from typing import Any
+
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 
 from ..._local import LocalFn, gather_neighbours
 from .._solvers import invert_local
 
-__all__ = ["reference_input"]
+__all__ = ["reference_input", "reference_input_of"]
 
 
 def reference_input(
@@ -51,3 +54,14 @@ def reference_input(
 
     _, (u_star, cost) = jax.lax.scan(body, 0.5 * (lo + hi), (reference[:-1], reference[1:]))
     return u_star, cost
+
+
+@eqx.filter_jit
+def reference_input_of(
+    model: Any, reference: jax.Array, lo: jax.Array, hi: jax.Array, index: jax.Array,
+    mask: jax.Array, iterations: int,
+) -> tuple[jax.Array, jax.Array]:  # fmt: skip
+    """:func:`reference_input` of ``model.local`` (a model or a plant), compiled once
+    per model structure and horizon: every controller that needs Û* of the same model
+    (IDDOTTC, the feed-forward baseline) runs this one program."""
+    return reference_input(model.local, reference, lo, hi, index, mask, iterations=iterations)
