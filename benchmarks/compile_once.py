@@ -144,7 +144,7 @@ def part_large(n_agents: int, steps: int, repeats: int) -> dict[str, Any]:
 
     refj = jnp.asarray(ref, jnp.float32)
     y0 = jnp.zeros((n_agents, 2), jnp.float32)
-    keys = jax.random.split(jax.random.key(0), _rollout.CHUNK + 1)
+    keys = jax.random.key_data(jax.random.split(jax.random.key(0), _rollout.CHUNK + 1))  # raw
     ks = jnp.arange(_rollout.CHUNK, dtype=jnp.int32)
     big = jnp.asarray(2**30, jnp.int32)
 
