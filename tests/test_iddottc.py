@@ -540,3 +540,92 @@ def test_jacobi_svd_matches_lapack(n, m):
     np.testing.assert_allclose(np.asarray(b)[keep], expected[keep], rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(np.asarray(b)[1], expected[1], atol=1e-3)
     assert bool(ill[0]) and np.isinf(cond[0]) and (m == 1 or bool(ill[1]))
+
+
+def _two_root_case(alpha_grid: int, t: float):
+    """A step (k = 2) of IDDOTTC on an exact sine model where the mean-value residual
+    of (49) of agent 0 has several roots in (0, 1): along the line from x̂*(1) to x(1)
+    the derivative 0.3 + 2.5 cos(5 y) swings through ±2.8."""
+    from iddc import IDDOTTC
+    from iddc.control import Observation
+
+    def local(y, phi, u):
+        return 0.3 * y + 0.5 * jnp.sin(5.0 * y) + 0.1 * phi.sum(1) + u
+
+    plant = Plant.from_local(Graph.ring(3), local, n=1, m=1, u_bounds=(-3, 3))
+    ctrl = IDDOTTC(plant, c=-0.3, dtype=jnp.float64, feedback="measured", alpha_grid=alpha_grid)
+    ref = jnp.zeros((6, 3, 1), jnp.float64)
+    st = ctrl.init(ref, jnp.zeros((3, 1), jnp.float64))
+    y_prev = jnp.asarray([[1.2], [0.0], [0.0]])
+    st = st._replace(
+        k=jnp.asarray(2, jnp.int32), y_prev=y_prev, e_prev=y_prev - ref[1],
+        u_prev=jnp.asarray([[0.1], [0.0], [0.0]]), u_star_prev=st.u_star[1],
+        g_prev=jnp.full_like(st.g_prev, 0.2), g_prev2=jnp.full_like(st.g_prev, 0.1),
+    )  # fmt: skip
+    y = jnp.asarray([[t], [0.0], [0.0]])
+    obs = Observation(jnp.asarray(2, jnp.int32), y, jnp.ones(3, bool))
+    u, new = ctrl.step(st, obs)
+    return plant, st, np.asarray(u), float(new.alpha[0, 0])
+
+
+@pytest.mark.parametrize("t", [0.5, -1.5])
+def test_several_mean_value_roots_give_the_root_nearest_half_whatever_the_grid(t):
+    """(49) with several roots: the one nearest ½, for alpha_grid 12, 16 and 24 alike
+    (the old rule, the sign-change cell with ends nearest zero, picked 0.81 with 12
+    nodes and 0.23 with 16 for t = 0.5)."""
+    from scipy.optimize import brentq
+
+    from iddc.control.iddottc._mean_value import Regressor, g_hat_tangent, residuals_at_nodes
+
+    runs = [_two_root_case(grid, t) for grid in (12, 16, 24)]
+    plant, st, _, _ = runs[0]
+    g = plant.graph
+    index, mask = jnp.asarray(g.neighbour_index), jnp.asarray(g.neighbour_mask)
+    nb = lambda Y: gather_neighbours(index, mask, Y)  # noqa: E731
+    x = Regressor(st.y_prev, nb(st.y_prev), st.u_prev)
+    x_star = Regressor(st.reference[1], nb(st.reference[1]), st.u_star_prev)
+    d = g_hat_tangent(st.e_prev, st.b_prev, jnp.asarray(g.support_index),
+                      jnp.asarray(g.support_mask), index, mask)  # fmt: skip
+
+    def r(a: float) -> float:
+        h, _ = residuals_at_nodes(plant.local, x_star, x, d, np.asarray([a]))
+        return t - float(h[0, 0, 0])
+
+    dense = np.linspace(1e-6, 1 - 1e-6, 2001)
+    vals = t - np.asarray(residuals_at_nodes(plant.local, x_star, x, d, dense)[0][:, 0, 0])
+    cells = np.flatnonzero(vals[:-1] * vals[1:] < 0)
+    assert cells.size >= 2  # really several roots
+    roots = np.array([brentq(r, dense[q], dense[q + 1], xtol=1e-14) for q in cells])
+    nearest = roots[np.argmin(np.abs(roots - 0.5))]
+    alphas = [a for *_, a in runs]
+    np.testing.assert_allclose(alphas, nearest, atol=1e-6)
+    for _, _, u, _ in runs[1:]:
+        np.testing.assert_allclose(u, runs[0][2], atol=1e-6)
+
+
+def test_both_root_solvers_take_the_root_nearest_half():
+    """Quadratics (α − a)(α − b) with two roots in (0, 1), and a positive one: the
+    interpolating search (12 and 24 nodes) and the monitor's bounded search return
+    the root nearest ½, and the minimum where there is no root."""
+    from iddc.control._solvers import (
+        bounded_root_or_min,
+        chebyshev_nodes,
+        interpolated_root_or_min,
+    )
+
+    pairs = np.array([[0.2, 0.7], [0.1, 0.45], [0.55, 0.95], [0.3, 0.62]])
+    expect = np.array([0.7, 0.45, 0.55, 0.62])
+
+    def signed(al):  # (5,) -> (5,): four two-root quadratics and (α − 0.3)² + 0.01
+        two = (al[:4] - pairs[:, 0]) * (al[:4] - pairs[:, 1])
+        return jnp.concatenate([two, ((al[4] - 0.3) ** 2 + 0.01)[None]])
+
+    for count in (12, 24):
+        nodes = chebyshev_nodes(count, jnp.float64)
+        values = jax.vmap(lambda a: signed(jnp.full((5,), a)))(jnp.asarray(nodes))
+        alpha, val = interpolated_root_or_min(values, nodes)
+        np.testing.assert_allclose(np.asarray(alpha), [*expect, 0.3], atol=1e-9)
+        assert float(val[4]) == pytest.approx(0.01, rel=1e-9)
+    alpha, val = bounded_root_or_min(signed, (5,), jnp.float64)
+    np.testing.assert_allclose(np.asarray(alpha[:4]), expect, atol=1e-9)
+    assert float(alpha[4]) == pytest.approx(0.3, abs=1e-4) and float(val[4]) < 0.01 + 1e-8

@@ -13,10 +13,11 @@ length ``n + n d_i + m``):
   of the stacked parameters (:mod:`iddc.model._network`), the Jacobian analytic
   (a backward sweep through the MLP, directional derivatives by a forward sweep);
 - (49): for every output row j, α_ij minimises ``|t_ij − ∇f̂_ij(ẑ_ij(α)) · d_i|``
-  on (0, 1): the controller's ``alpha_grid`` Chebyshev nodes pick the bracket (the
-  same rule as the controller's search), then SciPy solves
-  it to ``ALPHA_XATOL``: :func:`scipy.optimize.brentq` where the residual changes
-  sign, :func:`scipy.optimize.minimize_scalar` (bounded Brent) elsewhere. The
+  on (0, 1) by the controller's rule: a root where there is one, the root nearest ½
+  of several (located on a dense uniform scan of ``_ROOT_SCAN`` points, whatever
+  ``alpha_grid``, and solved to ``ALPHA_XATOL`` by :func:`scipy.optimize.brentq`);
+  without one, the ``alpha_grid`` Chebyshev nodes pick the bracket and
+  :func:`scipy.optimize.minimize_scalar` (bounded Brent) solves it. The
   controller solves on the nodes' polynomial interpolant with a fixed iteration
   count (``alpha_refine``); this is the converged answer on the true residual;
 - (42): the spectral norm exactly (dense for small systems, ARPACK on the sparse
@@ -56,6 +57,7 @@ _IMPLEMENTED = frozenset(
 #: Below this many rows the spectral norm is a dense SVD, above it ARPACK.
 _DENSE_ROWS = 512
 _EPS_ALPHA = 1e-6  # the open interval (0, 1) is searched as [eps, 1 - eps], as iddc does
+_ROOT_SCAN = 2049  # points of the uniform scan that locates the roots of (49)
 
 _DERIVATIVES = {
     "tanh": lambda a: 1.0 - np.tanh(a) ** 2,
@@ -224,36 +226,43 @@ class NaiveIDDOTTC:
         def grid_values(pts: np.ndarray) -> np.ndarray:  # signed residuals (G, n)
             return target - a.net.directional(x_star + pts[:, None] * line, d)
 
+        dense = np.linspace(_EPS_ALPHA, 1.0 - _EPS_ALPHA, _ROOT_SCAN)
+        dense_values = grid_values(dense)  # (scan, n): every row's roots located at once
         alphas = np.empty(self.n)
         for j in range(self.n):
-            alphas[j] = self._root_or_min(lambda al, j=j: signed(al, j), grid_values, j)
+            alphas[j] = self._root_or_min(
+                lambda al, j=j: signed(al, j), grid_values, j, dense, dense_values[:, j]
+            )
         return alphas
 
-    def _root_or_min(self, r: Any, grid_values: Any, j: int) -> float:
+    def _root_or_min(
+        self, r: Any, grid_values: Any, j: int, dense: np.ndarray, dense_values: np.ndarray
+    ) -> float:
         """The controller's rule
         (:func:`~iddc.control._solvers.interpolated_root_or_min`) on the true residual:
-        on ``alpha_grid`` Chebyshev nodes over [eps, 1 − eps], the sign change of r
-        whose ends are nearest zero, solved exactly (Brent's root finder); without
-        one, the minimum of |r| between the best node's neighbours (bounded Brent).
-        The best node stays a candidate. (The controller solves the same problem on
-        the nodes' interpolant.)"""
+        of the roots of r in (0, 1) (sign changes on a dense uniform scan, solved
+        exactly by Brent's root finder), the one nearest ½; without one, on the
+        ``alpha_grid`` Chebyshev nodes over [eps, 1 − eps], the minimum of |r| between
+        the best node's neighbours (bounded Brent), the best node staying a
+        candidate. (The controller solves the same problem on the nodes'
+        interpolant.)"""
+        change = dense_values[:-1] * dense_values[1:] < 0
+        if change.any():
+            mids = 0.5 * (dense[:-1] + dense[1:])
+            q = int(np.argmin(np.where(change, np.abs(mids - 0.5), np.inf)))
+            root = brentq(r, dense[q], dense[q + 1], xtol=ALPHA_XATOL, rtol=4 * np.finfo(float).eps)
+            return float(root)
         grid = self.ctrl.alpha_grid
         t = 0.5 * (1.0 - np.cos(np.pi * np.arange(grid) / (grid - 1)))
         pts = _EPS_ALPHA + (1.0 - 2.0 * _EPS_ALPHA) * t
         vals = grid_values(pts)[:, j]
         absv = np.abs(vals)
         best = int(np.argmin(absv))
-        change = vals[:-1] * vals[1:] < 0
-        if change.any():
-            score = np.where(change, np.minimum(absv[:-1], absv[1:]), np.inf)
-            q = int(np.argmin(score))
-            cand = brentq(r, pts[q], pts[q + 1], xtol=ALPHA_XATOL, rtol=4 * np.finfo(float).eps)
-        else:
-            lo, hi = pts[max(best - 1, 0)], pts[min(best + 1, grid - 1)]
-            cand = minimize_scalar(
-                lambda al: abs(r(al)), bounds=(lo, hi), method="bounded",
-                options={"xatol": ALPHA_XATOL},
-            ).x  # fmt: skip
+        lo, hi = pts[max(best - 1, 0)], pts[min(best + 1, grid - 1)]
+        cand = minimize_scalar(
+            lambda al: abs(r(al)), bounds=(lo, hi), method="bounded",
+            options={"xatol": ALPHA_XATOL},
+        ).x  # fmt: skip
         return float(cand) if abs(r(float(cand))) < absv[best] else float(pts[best])
 
     def _split(self, a: _Agent, jac: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

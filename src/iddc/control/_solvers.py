@@ -33,6 +33,7 @@ from .._local import LocalFn
 
 __all__ = [
     "barycentric",
+    "bounded_root_or_min",
     "bounded_scalar_min",
     "chebyshev_nodes",
     "input_jacobian",
@@ -262,6 +263,53 @@ def bounded_scalar_min(
     return alpha, jnp.minimum(value, grid_best)
 
 
+def bounded_root_or_min(
+    signed: Callable[[jax.Array], jax.Array],
+    shape: tuple[int, ...],
+    dtype: jnp.dtype,
+    *,
+    grid: int = 32,
+    refine: int = 30,
+    eps: float = 1e-6,
+    shared: Callable[[jax.Array], jax.Array] | None = None,
+) -> tuple[jax.Array, jax.Array]:
+    """``min |r_p(α)|`` over (0, 1) for many independent signed functions, with the
+    root rule of :func:`interpolated_root_or_min` on the functions themselves.
+
+    ``signed(alpha)`` and ``shared(a)`` as in :func:`bounded_scalar_min`, signed.
+    Where r changes sign on the uniform grid of ``grid`` cells over [eps, 1 − eps],
+    the root nearest ½ (the sign-change cell whose midpoint is nearest ½, the left
+    one on a tie), solved by ``refine`` Illinois steps; elsewhere the minimum of |r|
+    (:func:`bounded_scalar_min`). Returns ``(alpha, |r(alpha)|)``.
+    """
+    pts = jnp.linspace(eps, 1.0 - eps, grid + 1, dtype=dtype)
+    at_all = shared if shared is not None else (lambda a: signed(jnp.full(shape, a, dtype)))
+    vals = jax.vmap(at_all)(pts)  # (grid + 1, *shape)
+    change = vals[:-1] * vals[1:] < 0
+    bracketed = jnp.any(change, axis=0)
+    dist = jnp.abs(0.5 * (pts[:-1] + pts[1:]) - 0.5).reshape((grid,) + (1,) * len(shape))
+    q = jnp.argmin(jnp.where(change, dist, jnp.inf), axis=0)
+    take = lambda a, i: jnp.take_along_axis(a, i[None], axis=0)[0]  # noqa: E731
+    a, b = pts[q], pts[q + 1]
+    fa, fb = take(vals, q), take(vals, q + 1)
+
+    def body(_: int, carry: tuple) -> tuple:
+        a, b, fa, fb = carry
+        den = fb - fa
+        x = jnp.where(den != 0, b - fb * (b - a) / jnp.where(den != 0, den, 1.0), b)
+        x = jnp.clip(x, jnp.minimum(a, b), jnp.maximum(a, b))
+        fx = signed(x)
+        swap = fx * fb < 0
+        return jnp.where(swap, b, a), x, jnp.where(swap, fb, 0.5 * fa), fx
+
+    a, b, fa, fb = jax.lax.fori_loop(0, refine, body, (a, b, fa, fb))
+    at_min, v_min = bounded_scalar_min(
+        lambda al: jnp.abs(signed(al)), shape, dtype, grid=grid, eps=eps,
+        shared=None if shared is None else (lambda s_: jnp.abs(shared(s_))),
+    )  # fmt: skip
+    return jnp.where(bracketed, b, at_min), jnp.where(bracketed, jnp.abs(fb), v_min)
+
+
 def chebyshev_nodes(count: int, dtype: jnp.dtype, *, eps: float = 1e-6) -> np.ndarray:
     """``count`` Chebyshev points of the second kind on ``[eps, 1 − eps]``, increasing
     (both ends included): the nodes on which polynomial interpolation of a smooth
@@ -335,11 +383,14 @@ def interpolated_root_or_min(
     search runs on the polynomial interpolant ``p`` of the values
     (:func:`barycentric`), so it needs no further evaluations of r:
 
-    1. on the nodes: where r changes sign between consecutive nodes, the interval
-       whose ends are closest to zero is kept (any root beats no root); elsewhere
-       the two cells around the node of least |r|;
-    2. the interpolant on a fine grid (each cell cut into ``subdivisions``; one
-       matrix product for all problems) narrows that to one fine cell;
+    1. the interpolant on a fine grid (each cell between nodes cut into
+       ``subdivisions``; one matrix product for all problems);
+    2. a root beats no root, and of several roots the one **nearest ½** is taken:
+       among the fine cells where p changes sign, the one whose midpoint is nearest
+       ½ (the left one on a tie). The rule is a property of r, not of the grid, so
+       any node count that resolves the roots picks the same root. Without a sign
+       change: the fine point of least |p| in the two cells around the node of
+       least |r|;
     3. ``iterations`` derivative-free steps on the interpolant, one evaluation per
        problem each: Illinois (modified regula falsi) in the fine bracket for a
        root, successive parabolic interpolation on the three fine points around
@@ -347,9 +398,9 @@ def interpolated_root_or_min(
        interpolant is nearly linear (nearly quadratic), so a few steps reach
        rounding.
 
-    The best node and the best fine point stay candidates. For a function analytic
-    near the interval the interpolant converges geometrically in G. Returns
-    ``(alpha, |p(alpha)|)``, both of shape ``shape``.
+    Without a root, the best node and the best fine point stay candidates. For a
+    function analytic near the interval the interpolant converges geometrically in
+    G. Returns ``(alpha, |p(alpha)|)``, both of shape ``shape``.
     """
     count = nodes.shape[0]
     shape = values.shape[1:]
@@ -359,10 +410,6 @@ def interpolated_root_or_min(
     take = lambda a, i: jnp.take_along_axis(a, i[None], axis=0)[0]  # noqa: E731
     absv = jnp.abs(flat)
     best = jnp.argmin(absv, axis=0)
-    change = flat[:-1] * flat[1:] < 0
-    score = jnp.where(change, jnp.minimum(absv[:-1], absv[1:]), jnp.inf)
-    pair = jnp.argmin(score, axis=0)
-    bracketed = jnp.any(change, axis=0)
 
     # 2. the interpolant on the fine grid (node q is fine point q * subdivisions)
     sub = subdivisions
@@ -375,14 +422,13 @@ def interpolated_root_or_min(
     n_fine = fine.shape[0]
     vf = interp @ flat  # (M, K)
     vf = vf.at[::sub].set(flat)  # exactly the node values at the nodes
-    # bracketed: the sign change in the chosen cell whose ends are nearest zero
-    win = pair[None] * sub + jnp.arange(sub + 1)[:, None]  # (sub + 1, K)
-    wv = vf[win, cols]
-    wchange = wv[:-1] * wv[1:] < 0
-    wscore = jnp.where(wchange, jnp.minimum(jnp.abs(wv[:-1]), jnp.abs(wv[1:])), jnp.inf)
-    fpair = take(win, jnp.argmin(wscore, axis=0))
-    ra, rb = fine[fpair], fine[jnp.minimum(fpair + 1, n_fine - 1)]
-    fra, frb = vf[fpair, cols], vf[jnp.minimum(fpair + 1, n_fine - 1), cols]
+    # bracketed: of the fine cells where p changes sign, the one nearest ½
+    fchange = vf[:-1] * vf[1:] < 0  # (M - 1, K)
+    bracketed = jnp.any(fchange, axis=0)
+    dist = jnp.abs(0.5 * (fine[:-1] + fine[1:]) - 0.5)  # a constant of the grid
+    fpair = jnp.argmin(jnp.where(fchange, dist[:, None], jnp.inf), axis=0)
+    ra, rb = fine[fpair], fine[fpair + 1]
+    fra, frb = vf[fpair, cols], vf[fpair + 1, cols]
     # unbracketed: the fine point of least |p| within the cells around the best node
     win2 = jnp.clip((best[None] - 1) * sub + jnp.arange(2 * sub + 1)[:, None], 0, n_fine - 1)
     fbest = take(win2, jnp.argmin(jnp.abs(vf[win2, cols]), axis=0))
@@ -430,9 +476,11 @@ def interpolated_root_or_min(
 
     carry = (ra, rb, fra, frb, m0, m1, m2, h0, h1, h2)
     _, xr, _, fxr, _, xm, _, _, hm, _ = jax.lax.fori_loop(0, iterations, body, carry, unroll=True)
-    x_final = jnp.where(bracketed, xr, xm)
-    f_final = jnp.where(bracketed, jnp.abs(fxr), jnp.abs(hm))
-    cand = jnp.stack([nodes[best], fine[fbest], x_final])
-    fcand = jnp.stack([jnp.abs(take(flat, best)), jnp.abs(vf[fbest, cols]), f_final])
+    # a root: the one nearest ½ (another root's node must not win on |p|); none: the
+    # least |p| of the best node, the best fine point and the refined minimum
+    cand = jnp.stack([nodes[best], fine[fbest], xm])
+    fcand = jnp.stack([jnp.abs(take(flat, best)), jnp.abs(vf[fbest, cols]), jnp.abs(hm)])
     pick = jnp.argmin(fcand, axis=0)
-    return take(cand, pick).reshape(shape), take(fcand, pick).reshape(shape)
+    alpha = jnp.where(bracketed, xr, take(cand, pick))
+    value = jnp.where(bracketed, jnp.abs(fxr), take(fcand, pick))
+    return alpha.reshape(shape), value.reshape(shape)

@@ -27,9 +27,10 @@ measured Y(1). With ``feedback="measured"`` y(k) is used in place of ``Ŷ(k)``.
 Departures from the paper, each also stated where it happens:
 - the predicted input Û(k) of (43) is clipped to D_u (the applied input is);
 - the gain solve (47) is Tikhonov-filtered so that a rank-deficient ``F̌_{i,u}``
-  (A4 failing) gives a bounded gain and a flag, never NaN;
-- the tolerance check (III-D) uses the latest *measured* error ``e_i(k−1)`` in both
-  timing modes, so that it is causal.
+  (A4 failing) gives a bounded gain and a flag, never NaN.
+
+The tolerance check of III-D freezes ``B_i`` on the latest measured error
+``e_i(k−1)`` in both timing modes, which is the paper's rule.
 """
 
 from __future__ import annotations

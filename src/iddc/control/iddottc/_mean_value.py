@@ -11,7 +11,8 @@ How (ALGORITHM.md §4.3 leaves the search open). The directional derivatives
 so they are evaluated at ``alpha_grid`` Chebyshev nodes on (0, 1) in one batched
 model pass; the residual ``r_ij(α) = t_ij − h_ij(α)`` is then solved on its
 polynomial interpolant (:func:`~iddc.control._solvers.interpolated_root_or_min`:
-the root where r changes sign between two nodes, else the minimum of |r| near the
+a root where r changes sign, the root nearest ½ of several, so that the answer does
+not depend on the node count; else the minimum of |r| near the
 best node), which needs no further model passes. The network is analytic, so the
 interpolant converges geometrically in the number of nodes; the Jacobian rows are
 then taken at α̂ exactly and the residual reported is the exact one,

@@ -21,7 +21,7 @@ from ..._errors import ParameterError
 from ..._local import gather_neighbours
 from ...plant import Plant
 from ...trajectory import Trajectory
-from .._solvers import bounded_scalar_min
+from .._solvers import bounded_root_or_min
 from ._contraction import matrix_norm
 from ._mean_value import Regressor, g_from_jacobians, jacobian_rows_at
 from ._reference_input import reference_input
@@ -70,31 +70,32 @@ class Theorem2Report:
 
 
 def true_mean_value_alpha(
-    fn: Any, x_star: Regressor, x: Regressor, *, grid: int = 32, refine: int = 20
+    fn: Any, x_star: Regressor, x: Regressor, *, grid: int = 32, refine: int = 30
 ) -> tuple[jax.Array, jax.Array]:
     """α_ij ∈ (0, 1) with ``f_ij(x) − f_ij(x*) = ∇f_ij(x* + α(x − x*)) · (x − x*)``.
 
-    Solved as ``min |residual|`` (a root when one exists). Returns (α (N, n), the
+    A root of the signed residual where there is one (the root nearest ½ of several,
+    the controller's rule), else ``min |residual|``
+    (:func:`~iddc.control._solvers.bounded_root_or_min`). Returns (α (N, n), the
     absolute residual left (N, n)).
     """
     diff = Regressor(x.y - x_star.y, x.phi - x_star.phi, x.u - x_star.u)
     lhs = fn(*x) - fn(*x_star)
     n = x.y.shape[1]
 
-    def objective(alpha: jax.Array) -> jax.Array:
+    def signed(alpha: jax.Array) -> jax.Array:
         rows = []
         for j in range(n):
             z = x_star.lerp(x, alpha[:, j])
             rows.append(jax.jvp(fn, tuple(z), tuple(diff))[1][:, j])
-        return jnp.abs(lhs - jnp.stack(rows, 1))
+        return lhs - jnp.stack(rows, 1)
 
     def shared(a: jax.Array) -> jax.Array:  # every row at the same α: one JVP
         z = x_star.lerp(x, jnp.full(x.y.shape[:1], a, x.y.dtype))
-        return jnp.abs(lhs - jax.jvp(fn, tuple(z), tuple(diff))[1])
+        return lhs - jax.jvp(fn, tuple(z), tuple(diff))[1]
 
-    return bounded_scalar_min(
-        objective, x.y.shape, x.y.dtype, grid=grid, refine=refine, shared=shared
-    )
+    return bounded_root_or_min(signed, x.y.shape, x.y.dtype, grid=grid, refine=refine,
+                               shared=shared)  # fmt: skip
 
 
 def theorem2_monitor(
