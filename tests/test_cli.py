@@ -61,7 +61,12 @@ def test_default_run_leaves_a_complete_run_folder(default_run):
                 "stages.json", "monitor/paper.json"):  # fmt: skip
         assert (folder / rel).is_file(), rel
     metrics = json.loads((folder / "metrics.json").read_text())
-    assert set(metrics) == {"paper", "feedforward", "one_step", "mfac", "pid", "oracle"}
+    assert set(metrics) == {"paper", "plus", "feedforward", "one_step", "mfac", "pid", "oracle"}
+    # the peers are tuned (on the tuning seed), and say with what
+    for name in ("mfac", "pid", "one_step"):
+        tuning = json.loads((folder / "tuning" / f"{name}.json").read_text())
+        assert tuning["score"] <= tuning["default"] and tuning["seed"] != 0
+        assert metrics[name]["tuned_options"] == tuning["best"]
     for name in metrics:
         assert (folder / "trajectories" / f"{name}.npz").is_file()
     # the paper's controller tracks the reference

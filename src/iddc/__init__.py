@@ -42,6 +42,8 @@ _EXPORTS: dict[str, str] = {
     # closed loop and results
     "simulate": "iddc.simulation",
     "use_compilation_cache": "iddc._runtime",
+    "tune": "iddc.tuning",
+    "TuneResult": "iddc.tuning",
     "Trajectory": "iddc.trajectory",
     "tracking_metrics": "iddc.metrics",
     # errors and status
@@ -85,6 +87,7 @@ __all__ = [
     "Status",
     "Theorem2Report",
     "Trajectory",
+    "TuneResult",
     "benchmarks",
     "excite",
     "fit",
@@ -93,6 +96,7 @@ __all__ = [
     "simulate",
     "theorem2_monitor",
     "tracking_metrics",
+    "tune",
     "use_compilation_cache",
 ]
 
@@ -136,3 +140,4 @@ if TYPE_CHECKING:  # pragma: no cover
     from .plant import Plant
     from .simulation import simulate
     from .trajectory import Trajectory
+    from .tuning import TuneResult, tune

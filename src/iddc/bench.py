@@ -21,6 +21,7 @@ __all__ = ["BENCH_CONTROLLERS", "control_quality", "format_table"]
 #: label -> (kind, options). IDDOTTC in both timing modes and both norm modes.
 BENCH_CONTROLLERS: dict[str, tuple[str, dict[str, Any]]] = {
     "paper": ("iddottc", {"feedback": "predicted", "norm": "global"}),
+    "plus": ("iddottc", {"preset": "plus"}),
     "iddottc-measured": ("iddottc", {"feedback": "measured", "norm": "global"}),
     "iddottc-local": ("iddottc", {"feedback": "predicted", "norm": "local"}),
     "feedforward": ("feedforward", {}),
@@ -31,6 +32,8 @@ BENCH_CONTROLLERS: dict[str, tuple[str, dict[str, Any]]] = {
 }
 
 _PLANT_OPTIONS: dict[str, dict[str, Any]] = {"scalable_ring": {"n_agents": 20}}
+#: the kinds ``tune=True`` tunes (the peers; IDDOTTC's presets are chosen by protocol)
+_TUNED = ("one_step", "mfac", "pid")
 
 
 def control_quality(
@@ -41,9 +44,15 @@ def control_quality(
     steps: int = 200,
     data_steps: int = 3000,
     epochs: int = 200,
+    tune: bool = False,
+    tune_trials: int = 16,
     log: Callable[[str], None] = lambda msg: None,
 ) -> dict[str, Any]:
-    """Run the benchmark; returns a JSON-ready dict ``{"cells": [...], "summary": {...}}``."""
+    """Run the benchmark; returns a JSON-ready dict ``{"cells": [...], "summary": {...}}``.
+
+    ``tune``: the peers (one-step inverse, MFAC, PID) are tuned first in every cell
+    (:func:`iddc.tune`, ``tune_trials`` closed loops on the tuning seed, never an
+    evaluation seed), and every cell records the options it ran with."""
     from . import benchmarks
     from .control._registry import make_controller
     from .control.iddottc import theorem2_monitor
@@ -78,6 +87,12 @@ def control_quality(
                 if kind == "iddottc":
                     options.setdefault("c", info.c)
                     options["label"] = label
+                if tune and kind in _TUNED:
+                    from .tuning import tune as tune_fn
+
+                    res = tune_fn(kind, plant, ref, model=model, steps=steps, base=options,
+                                  trials=tune_trials)  # fmt: skip
+                    options = dict(res.best)
                 ctrl = make_controller(kind, model=model, plant=plant, options=options)
                 t1 = time.perf_counter()
                 traj = simulate(plant, ctrl, ref, steps, seed=seed)
@@ -92,6 +107,7 @@ def control_quality(
                     "seconds": time.perf_counter() - t1,
                     "fit_seconds": t_fit,
                     "model_rmse_ratio": _max_ratio(val),
+                    "options": {k: v for k, v in options.items() if k != "label"},
                 }  # fmt: skip
                 if kind == "iddottc":
                     rep = theorem2_monitor(
@@ -105,7 +121,7 @@ def control_quality(
                 log(f"{pname:14s} seed {seed} {label:17s} steady RMSE {cell['steady_rmse']:.4g}")
     return {"cells": cells, "summary": _summarise(cells), "config": {
         "plants": plants, "controllers": labels, "seeds": seeds, "steps": steps,
-        "data_steps": data_steps, "epochs": epochs}}  # fmt: skip
+        "data_steps": data_steps, "epochs": epochs, "tune": tune}}  # fmt: skip
 
 
 def _max_ratio(val: dict[str, Any]) -> float | None:

@@ -340,6 +340,9 @@ def bench(
     steps: Annotated[int, typer.Option(min=10, help="Closed-loop steps.")] = 200,
     data_steps: Annotated[int, typer.Option(min=100, help="Excitation samples.")] = 3000,
     epochs: Annotated[int, typer.Option(min=1)] = 200,
+    tune: Annotated[
+        bool, typer.Option("--tune", help="Tune the peers (one-step, MFAC, PID) per cell first.")
+    ] = False,
     out: Annotated[Path | None, typer.Option("--out", help="Write the JSON results here.")] = None,
     quiet: QuietOpt = False,
     as_json: JsonOpt = False,
@@ -356,7 +359,7 @@ def bench(
         result = control_quality(
             plants=None if plants == "all" else plants.split(","),
             controllers=None if controllers == "all" else controllers.split(","),
-            seeds=seeds, steps=steps, data_steps=data_steps, epochs=epochs,
+            seeds=seeds, steps=steps, data_steps=data_steps, epochs=epochs, tune=tune,
             log=lambda msg: console.print(msg),
         )  # fmt: skip
     except IDDCError as exc:

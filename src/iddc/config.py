@@ -17,7 +17,10 @@ Example (every key optional; the defaults are the built-in default run)::
     model: {hidden: [64, 64], epochs: 200}
     controllers:
       - {kind: iddottc, label: paper, beta: 0.5, c: -0.3}
+      - {kind: iddottc, label: plus, preset: plus}
       - {kind: feedforward}
+      - {kind: mfac}
+    tune: {enabled: true, trials: 24, kinds: [one_step, mfac, pid]}
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ __all__ = [
     "PlantSpec",
     "ReferenceSpec",
     "RunConfig",
+    "TuneSpec",
     "apply_overrides",
     "load_config",
     "load_plant",
@@ -113,6 +117,7 @@ class ControllerSpec(_Strict):
 def _default_controllers() -> list[ControllerSpec]:
     return [
         ControllerSpec(kind="iddottc", label="paper"),
+        ControllerSpec(kind="iddottc", label="plus", preset="plus"),
         ControllerSpec(kind="feedforward"),
         ControllerSpec(kind="one_step"),
         ControllerSpec(kind="mfac"),
@@ -124,6 +129,24 @@ def _default_controllers() -> list[ControllerSpec]:
 class MetricsSpec(_Strict):
     skip: Annotated[int, Field(ge=0)] | None = None
     delta: Annotated[float, Field(gt=0)] | None = None
+
+
+class TuneSpec(_Strict):
+    """Tune the peers before they run (:func:`iddc.tune`): every controller whose kind
+    is in ``kinds`` gets the options it does not set from a seeded search of
+    ``trials`` closed loops on the run's plant and reference (noise from the tuning
+    seed, never the run's). ``tune: false`` (or ``true``) is short for ``enabled``."""
+
+    enabled: bool = True
+    trials: Annotated[int, Field(ge=1, le=10_000)] = 24
+    kinds: list[Literal["iddottc", "one_step", "mfac", "pid"]] = Field(
+        default_factory=lambda: ["one_step", "mfac", "pid"]
+    )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _from_bool(cls, value: Any) -> Any:
+        return {"enabled": value} if isinstance(value, bool) else value
 
 
 class RunConfig(_Strict):
@@ -138,6 +161,7 @@ class RunConfig(_Strict):
     model: ModelSpec = Field(default_factory=ModelSpec)
     controllers: list[ControllerSpec] = Field(default_factory=_default_controllers, min_length=1)
     metrics: MetricsSpec = Field(default_factory=MetricsSpec)
+    tune: TuneSpec = Field(default_factory=TuneSpec)
     monitor: bool = True
     figures: list[Literal["png", "svg"]] = Field(default_factory=lambda: ["png", "svg"])
 

@@ -274,9 +274,30 @@ def run_pipeline(
     trajs: dict[str, Any] = {}
     d_ref = hashlib.sha256(np.ascontiguousarray(ref).tobytes()).hexdigest()[:16]
     traj_digests = []
+    tuned: dict[str, dict[str, Any]] = {}
     for i, spec in enumerate(config.controllers):
         options = _controller_options(config, spec)
         upstream = d_model if CONTROLLERS[spec.kind][1] else _digest(plant_id)
+        if config.tune.enabled and spec.kind in config.tune.kinds:
+            trel = f"tuning/{spec.name}.json"
+            d_tune = _digest(_VERSION, "tune", upstream, plant_id, spec.kind, options, d_ref,
+                             config.tune.trials, config.steps)  # fmt: skip
+
+            def do_tune(spec: Any = spec, options: dict = options, trel: str = trel) -> None:
+                from .tuning import tune
+
+                res = tune(
+                    spec.kind, plant, ref, model=model, steps=config.steps,
+                    base={k: v for k, v in options.items() if k != "label"},
+                    trials=config.tune.trials, skip=config.metrics.skip,
+                    fixed=set(spec.options),
+                )  # fmt: skip
+                atomic_write_text(folder.path / trel, json.dumps(_jsonable(res.to_dict())))
+
+            stage(f"tune:{spec.name}", d_tune, [trel], do_tune)
+            best = json.loads((folder.path / trel).read_text())["best"]
+            options = {**best, **({"label": options["label"]} if "label" in options else {})}
+            tuned[spec.name] = best
         d_ctrl = _digest(_VERSION, "control", upstream, plant_id, spec.kind, options, d_ref,
                          config.seed)  # fmt: skip
         traj_digests.append(d_ctrl)
@@ -297,6 +318,8 @@ def run_pipeline(
         traj = Trajectory.load(folder.path / rel)
         trajs[spec.name] = traj
         metrics[spec.name] = traj.metrics(skip=config.metrics.skip, delta=config.metrics.delta)
+        if spec.name in tuned:  # the values the result was obtained with
+            metrics[spec.name]["tuned_options"] = tuned[spec.name]
 
         if spec.kind == "iddottc" and config.monitor and "gain" in traj.diagnostics:
             mrel = f"monitor/{spec.name}.json"

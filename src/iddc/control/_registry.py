@@ -27,6 +27,8 @@ def make_controller(
 
     ``model`` is the learned model (used by the model-based kinds), ``plant`` the
     true plant (used by the oracle, and for the input box of the model-free ones).
+    ``iddottc`` takes ``preset="paper"`` or ``"plus"`` (:meth:`IDDOTTC.paper`,
+    :meth:`IDDOTTC.plus`; the other options override the preset's).
     Unknown kinds and unknown or bad options raise :class:`ParameterError`.
     """
     from .baselines import MFAC, PID, FeedForward, OneStepInverse, Oracle
@@ -34,8 +36,12 @@ def make_controller(
 
     options = dict(options or {})
     label = options.pop("label", None)
+    preset = options.pop("preset", None) if kind == "iddottc" else None
+    presets = {None: IDDOTTC, "paper": IDDOTTC.paper, "plus": IDDOTTC.plus}
+    if preset not in presets:
+        raise ParameterError(f"iddottc preset must be 'paper' or 'plus'; got {preset!r}")
     factories = {
-        "iddottc": lambda: IDDOTTC(model, **options, **({"label": label} if label else {})),
+        "iddottc": lambda: presets[preset](model, **options, **({"label": label} if label else {})),
         "feedforward": lambda: FeedForward(model, **options),
         "one_step": lambda: OneStepInverse(model, **options),
         "mfac": lambda: MFAC(plant, **options),

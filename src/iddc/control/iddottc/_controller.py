@@ -55,6 +55,7 @@ from .._base import Controller, Observation, hyper
 from .._solvers import chebyshev_nodes
 from ._compensation import compensated_reference_input, filtered_residual
 from ._contraction import contraction_target, matrix_norm
+from ._estimator import EstimatorState, estimator_init, estimator_update
 from ._gain import gain, initial_gain, midpoint, predicted_input
 from ._law import control_input, freeze_gain
 from ._mean_value import (
@@ -101,6 +102,7 @@ class IDDOTTCState(NamedTuple):
     y_hat: jax.Array  # Ŷ(k)
     # beyond the paper (ALGORITHM.md §6)
     residual: jax.Array  # r̄(k), the filtered one-step model error (zero when off)
+    estimator: EstimatorState  # the Kalman bias filter's state (unused unless "kalman")
     u_star_prev: jax.Array  # the Û*(k−1) actually used (compensated or not)
     adapt: AdaptState  # adapted model parameters (empty when off)
 
@@ -142,12 +144,23 @@ class IDDOTTC(Controller):
         (dense SVD below), warm-started from the previous step's Ritz vector; 20
         steps are accurate to ~1e-6 from a cold start on random block-sparse
         matrices (60 power-iteration steps, the earlier method: ~3e-4).
-    compensation : {None, "residual"}
-        Beyond the paper: subtract the last measured one-step model error from the
-        target of (32) (:mod:`._compensation`). In the predicted timing the residual
-        of step k−1 is used (y(k) is not yet known); in measured timing that of k.
+    compensation : {None, "residual", "kalman"}
+        Beyond the paper: subtract the one-step model error from the target of (32)
+        (:mod:`._compensation`). In the predicted timing the estimate of step k−1 is
+        used (y(k) is not yet known); in measured timing that of k. ``"residual"``:
+        the last measured error, low-pass filtered by ``residual_filter``.
+        ``"kalman"``: a bias Kalman filter whose gain follows the noise and drift
+        it measures (:mod:`._estimator`); the filtered output ỹ(k) then stands in
+        for the measurement wherever the law reads one.
     residual_filter : float in [0, 1)
         First-order filter of the residual (0: none), for noisy measurements.
+    noise_std : float, array (N,) or (N, n), or None
+        ``"kalman"`` only: the sensor noise's standard deviation, if known: the
+        filter starts from it (None: from the model's validation RMSE, if it has
+        one) and then follows the noise it measures.
+    memory : float > 1, default 50
+        ``"kalman"`` only: the window, in steps, of the noise statistics, and the
+        inverse of the least gain.
     adaptation : {None, "rls", "sgd"}
         Beyond the paper: update the model online from closed-loop data
         (:mod:`iddc.control._adaptation`); needs a learned :class:`iddc.model.Model`.
@@ -197,6 +210,9 @@ class IDDOTTC(Controller):
     norm_iterations: int = eqx.field(static=True)
     compensation: str | None = eqx.field(static=True)
     residual_filter: jax.Array
+    memory: jax.Array
+    _noise_var: jax.Array | None
+    _prior_var: jax.Array | None
     adaptation: str | None = eqx.field(static=True)
     forgetting: jax.Array
     adapt_rate: jax.Array
@@ -230,6 +246,8 @@ class IDDOTTC(Controller):
         norm_iterations: int = 20,
         compensation: str | None = None,
         residual_filter: float = 0.0,
+        noise_std: Any = None,
+        memory: float = 50.0,
         adaptation: str | None = None,
         forgetting: float = 0.99,
         adapt_rate: float = 1e-2,
@@ -280,8 +298,13 @@ class IDDOTTC(Controller):
                 raise ParameterError(f"{name_} must lie in {interval}; got {v!r}")
         if not (0 < rcond < 1):
             raise ParameterError(f"rcond must lie in (0, 1); got {rcond!r}")
-        if compensation not in (None, "residual"):
-            raise ParameterError(f"compensation must be None or 'residual'; got {compensation!r}")
+        if compensation not in (None, "residual", "kalman"):
+            raise ParameterError(
+                f"compensation must be None, 'residual' or 'kalman'; got {compensation!r}"
+            )
+        if _real(memory) is None or not memory > 1:
+            raise ParameterError(f"memory must be a number > 1 (steps); got {memory!r}")
+        noise_var = _noise_variance(noise_std, n_agents, int(model.n))
         if _real(residual_filter) is None or not (0.0 <= residual_filter < 1.0):
             raise ParameterError(f"residual_filter must lie in [0, 1); got {residual_filter!r}")
         check_adaptation(adaptation, model, forgetting, adapt_rate)
@@ -303,6 +326,9 @@ class IDDOTTC(Controller):
         self.norm_iterations = int(norm_iterations)
         self.compensation = compensation
         self.residual_filter = hyper(residual_filter)
+        self.memory = hyper(memory)
+        self._noise_var = None if noise_var is None else jnp.asarray(noise_var.astype(self.dtype))
+        self._prior_var = _validation_variance(model, n_agents, int(model.n), self.dtype)
         self.adaptation = adaptation
         self.forgetting = hyper(forgetting)
         self.adapt_rate = hyper(adapt_rate)
@@ -469,6 +495,9 @@ class IDDOTTC(Controller):
             saturated=zb,
             y_hat=y0,
             residual=jnp.zeros_like(y0),
+            estimator=estimator_init(
+                y0, self._prior_var if self._noise_var is None else self._noise_var
+            ),
             u_star_prev=u_star[0],
             adapt=adapt_init(self.adaptation, self.model),
         )
@@ -504,6 +533,8 @@ class IDDOTTC(Controller):
         # §6 residual compensation: r̄(k) from y(k) − f̂(x(k−1)). The predicted timing
         # uses r̄(k−1), both in (32) and to correct the prediction ŷ(k) itself.
         residual = state.residual
+        estimator = state.estimator
+        y_law = y  # what the law reads as y(k): ỹ(k) with the Kalman compensation
         if self.compensation == "residual":
             residual = jnp.where(
                 k >= 1,
@@ -511,20 +542,33 @@ class IDDOTTC(Controller):
                 state.residual,
             )
             y_hat = jnp.where(k >= 1, f_prev + state.residual, y)
+        elif self.compensation == "kalman":
+            # the bias filter on z(k) = y(k) − f̂(x(k−1)); the filtered output
+            # ỹ(k) = f̂(x(k−1)) + d̂(k) replaces y(k) as the law's feedback and in (49)
+            # (a lost sample: the prediction with d̂(k−1)); E(k) and the regressors
+            # stay measured, as in the paper
+            ok = jnp.broadcast_to((obs.valid & (k >= 1))[:, None], y.shape)
+            estimator = estimator_update(
+                state.estimator, y - f_prev, ok, memory=self.memory
+            )
+            residual = jnp.where(k >= 1, estimator.d, state.residual)
+            y_hat = jnp.where(k >= 1, f_prev + state.residual, y)
+            y_law = jnp.where(k >= 1, f_prev + residual, y)
         r_used = residual if self.feedback == "measured" else state.residual
-        y_fb = y if self.feedback == "measured" else y_hat
+        y_law = y_law if self.compensation == "kalman" else y
+        y_fb = y_law if self.feedback == "measured" else y_hat
 
         # (39), (40), (49): α̂(k−1) against Y(k) (measured mode, and k−1 = 0) or Ŷ(k),
         # on the nodes' interpolant (no model pass).
         use_meas = (self.feedback == "measured") | (k == 1)
-        target_err = jnp.where(use_meas, y, y_hat) - y_star
+        target_err = jnp.where(use_meas, y_law, y_hat) - y_star
         alpha = search_alpha(
             target_err[None] - jnp.moveaxis(h_nodes, 1, 0), nodes, self.alpha_refine
         )
 
         # (32) online when compensating or adapting; (43): Û(k); the midpoint ž(k) of (44).
         u_star_k = state.u_star[k]
-        if self.compensation == "residual" or self.adaptation is not None:
+        if self.compensation is not None or self.adaptation is not None:
             # (32) again, online: against y*(k+1) − r̄ and/or with the adapted model
             u_star_k = compensated_reference_input(
                 fn, y_star, ref[k + 1], r_used, u_star_k, lo, hi, index, mask,
@@ -623,6 +667,7 @@ class IDDOTTC(Controller):
             saturated=saturated,
             y_hat=y_hat,
             residual=residual,
+            estimator=estimator,
             u_star_prev=u_star_k,
             adapt=adapt,
         )
@@ -648,6 +693,8 @@ class IDDOTTC(Controller):
             "saturated": state.saturated,
             "y_hat": state.y_hat,
         }
+        if self.compensation == "kalman":
+            out["kalman_gain"] = state.estimator.gain  # (N, n) K of the bias filter
         if self.record_matrices:
             out.update(gain=state.b_prev, g_check=state.g_check, g_hat_prev=state.g_prev)
         return out
@@ -660,6 +707,40 @@ def _real(v: Any) -> float | None:
     ):
         return None
     return float(v)
+
+
+def _validation_variance(model: Any, n_agents: int, n: int, dtype: Any) -> jax.Array | None:
+    """The model's one-step error variance per agent and output on its fit's held-out
+    data (None for a model without that report, e.g. a plant)."""
+    try:
+        rmse = np.asarray(model.validation["one_step_rmse"], dtype=float)
+    except (AttributeError, KeyError, TypeError, ValueError):
+        return None
+    if rmse.shape not in ((n_agents, n), (n_agents,)) or not np.all(np.isfinite(rmse)):
+        return None
+    var = np.broadcast_to((rmse**2).reshape(n_agents, -1), (n_agents, n))
+    return jnp.asarray(var.astype(dtype))
+
+
+def _noise_variance(noise_std: Any, n_agents: int, n: int) -> np.ndarray | None:
+    """``noise_std`` (None, a number, one per agent or one per agent and output) as
+    the variance per agent and output (N, n); a bad value raises ParameterError."""
+    if noise_std is None:
+        return None
+    try:
+        arr = np.asarray(noise_std, dtype=float)
+    except (TypeError, ValueError):
+        arr = None
+    if arr is None or arr.shape not in ((), (n_agents,), (n_agents, n)) or not (
+        np.all(np.isfinite(arr)) and np.all(arr >= 0)
+    ):
+        raise ParameterError(
+            f"noise_std must be None or finite numbers >= 0: one, one per agent "
+            f"({n_agents},) or one per agent and output ({n_agents}, {n}); got {noise_std!r}"
+        )
+    if arr.ndim == 1:
+        arr = arr[:, None]
+    return np.broadcast_to(arr**2, (n_agents, n)).copy()
 
 
 def _real_array(v: Any, shape: tuple[int, ...]) -> np.ndarray | None:

@@ -1,0 +1,171 @@
+"""Fair peers: a controller's hyper-parameters tuned per plant, on a tuning seed.
+
+A comparison is only as fair as its weakest-tuned law: MFAC with its textbook
+defaults can be several times worse than MFAC tuned to the plant. :func:`tune`
+gives every controller kind the same treatment: a seeded random search over a
+stated space (log-uniform where a parameter is a scale, uniform where it is a
+fraction), always including the defaults, scored by the steady RMSE of a closed
+loop on the given plant and reference with measurement noise drawn from a
+*tuning seed* (:data:`TUNING_SEED`, never one of the evaluation seeds 0, 1, …),
+so that no evaluation run is the run the parameters were chosen on.
+
+Every trial of one kind shares one compiled program (the hyper-parameters are
+array leaves), so a trial costs one warm closed loop: tens of milliseconds for the
+small suite plants.
+
+==============  =============================================================
+kind            space (the defaults are always trial 0)
+==============  =============================================================
+``mfac``        rho ∈ [0.05, 1], lam ∈ [0.01, 10] (log), eta ∈ [0.1, 2],
+                mu ∈ [0.1, 10] (log)
+``pid``         kp ∈ [0.02, 2] (log), ki ∈ [0.01, 1] (log), kd ∈ [0, 0.5]
+``iddottc``     beta ∈ [0.1, 3] (log), |c| ∈ [0.05, 0.95] with the sign of
+                the given (or suggested) c
+``one_step``    residual_filter ∈ [0, 0.95] (with residual compensation on)
+==============  =============================================================
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ._errors import IDDCError, ParameterError
+
+__all__ = ["SPACES", "TUNING_SEED", "TuneResult", "tune"]
+
+#: The noise seed of every tuning run (evaluation runs use seeds 0, 1, 2, …).
+TUNING_SEED = 7919
+
+#: kind -> parameter -> (low, high, "log" | "lin").
+SPACES: dict[str, dict[str, tuple[float, float, str]]] = {
+    "mfac": {
+        "rho": (0.05, 1.0, "lin"), "lam": (0.01, 10.0, "log"),
+        "eta": (0.1, 2.0, "lin"), "mu": (0.1, 10.0, "log"),
+    },
+    "pid": {"kp": (0.02, 2.0, "log"), "ki": (0.01, 1.0, "log"), "kd": (0.0, 0.5, "lin")},
+    "iddottc": {"beta": (0.1, 3.0, "log"), "c": (0.05, 0.95, "log")},
+    "one_step": {"residual_filter": (0.0, 0.95, "lin")},
+}  # fmt: skip
+
+
+@dataclass
+class TuneResult:
+    """What :func:`tune` found: the ``best`` options (the ``base`` options with the
+    tuned values), their ``score`` (steady RMSE on the tuning seed), the ``default``
+    score, and every trial as ``(options, score)``."""
+
+    kind: str
+    best: dict[str, Any]
+    score: float
+    default: float
+    seed: int
+    trials: list[tuple[dict[str, Any], float]] = field(default_factory=list)
+    seconds: float = 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        clean = lambda v: None if not math.isfinite(v) else v  # noqa: E731
+        return {
+            "kind": self.kind, "best": self.best, "score": clean(self.score),
+            "default": clean(self.default), "seed": self.seed, "seconds": self.seconds,
+            "trials": [{"options": o, "score": clean(s)} for o, s in self.trials],
+        }  # fmt: skip
+
+
+def _sample(space: dict[str, tuple[float, float, str]], rng: np.random.Generator) -> dict:
+    out = {}
+    for name, (lo, hi, scale) in space.items():
+        u = rng.uniform()
+        out[name] = float(math.exp(math.log(lo) + u * (math.log(hi) - math.log(lo)))
+                          if scale == "log" else lo + u * (hi - lo))  # fmt: skip
+    return out
+
+
+def tune(
+    kind: str,
+    plant: Any,
+    reference: Any,
+    *,
+    model: Any = None,
+    steps: int | None = None,
+    base: dict[str, Any] | None = None,
+    trials: int = 32,
+    seed: int = TUNING_SEED,
+    skip: int | None = None,
+    fixed: Any = (),
+) -> TuneResult:
+    """Tune controller ``kind``'s hyper-parameters on ``plant`` and ``reference``.
+
+    Parameters
+    ----------
+    kind : one of :data:`SPACES` (``"mfac"``, ``"pid"``, ``"iddottc"``, ``"one_step"``).
+    plant : the plant (its measurement noise is part of the problem).
+    reference : (T + 2, N, n) reference; ``steps`` defaults to its horizon T.
+    model : the learned model, for the model-based kinds.
+    base : fixed options (e.g. IDDOTTC's ``feedback``); the tuned ones are added.
+    trials : number of closed loops (the defaults plus ``trials − 1`` random points;
+        the search's own random numbers come from ``seed`` too).
+    seed : the noise seed of every trial (:data:`TUNING_SEED`; use a seed that no
+        evaluation run uses).
+    skip : the steady window's start, as in :meth:`iddc.Trajectory.metrics`.
+    fixed : names of parameters not to tune (set by the user: they stay as in
+        ``base``).
+
+    Returns
+    -------
+    TuneResult, whose ``best`` goes to the controller as keyword options.
+
+    Raises
+    ------
+    ParameterError
+        an unknown kind, ``trials`` < 1, or a model-based kind without a model.
+    """
+    from .control._registry import CONTROLLERS, make_controller
+    from .simulation import simulate
+
+    if kind not in SPACES:
+        raise ParameterError(f"cannot tune controller kind {kind!r}; tunable: {sorted(SPACES)}")
+    if not isinstance(trials, int | np.integer) or isinstance(trials, bool) or trials < 1:
+        raise ParameterError(f"trials must be an integer >= 1; got {trials!r}")
+    if CONTROLLERS[kind][1] and model is None:
+        raise ParameterError(f"tuning {kind!r} needs the learned model (model=...)")
+    ref = np.asarray(reference, float)
+    horizon = ref.shape[0] - 2 if steps is None else int(steps)
+    base = dict(base or {})
+    if kind == "one_step":
+        base.setdefault("compensation", "residual")
+    space = {k: v for k, v in SPACES[kind].items() if k not in set(fixed)}
+    sign = 1.0
+    if kind == "iddottc":
+        c0 = base.get("c", -0.3)
+        sign = -1.0 if float(np.ravel(c0)[0]) < 0 else 1.0
+    rng = np.random.default_rng(seed)
+    t0 = time.perf_counter()
+
+    def score(options: dict[str, Any]) -> float:
+        try:
+            ctrl = make_controller(kind, model=model, plant=plant, options=options)
+            traj = simulate(plant, ctrl, ref, horizon, seed=seed)
+        except IDDCError:
+            return math.inf
+        if not traj.ok:
+            return math.inf
+        val = traj.metrics(skip=skip)["overall"]["steady_rmse"]
+        return float(val) if math.isfinite(val) else math.inf
+
+    results: list[tuple[dict[str, Any], float]] = []
+    default = score(dict(base))
+    results.append((dict(base), default))
+    for _ in range(trials - 1 if space else 0):
+        point = _sample(space, rng)
+        if "c" in point:
+            point["c"] = sign * point["c"]
+        options = {**base, **point}
+        results.append((options, score(options)))
+    best, best_score = min(results, key=lambda r: r[1])
+    return TuneResult(kind=kind, best=best, score=best_score, default=default, seed=seed,
+                      trials=results, seconds=time.perf_counter() - t0)  # fmt: skip

@@ -1,0 +1,124 @@
+"""The noise-aware bias filter of IDDOTTC's ``compensation="kalman"``: equations
+against hand-worked values, statistics against the filter's own theory, and the
+closed loop removing a constant model error."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import iddc
+from iddc import Graph, Plant
+from iddc._errors import ParameterError
+from iddc.control.iddottc._estimator import estimator_init, estimator_update, steady_gain
+
+
+def test_steady_gain_solves_the_scalar_riccati_equation():
+    # λ = q / R = 2: s = (2 + √12) / 2 = 2.7320508, K = s / (1 + s) = 0.7320508
+    assert float(steady_gain(jnp.asarray(2.0), jnp.asarray(1.0))) == pytest.approx(
+        0.7320508075688772, rel=1e-12
+    )
+    for q, r in [(1e-4, 1e-2), (0.3, 0.05), (1.0, 1.0)]:
+        k = float(steady_gain(jnp.asarray(q), jnp.asarray(r)))
+        p_prior = k * r / (1 - k)  # K = P⁻ / (P⁻ + R)
+        assert p_prior**2 - q * p_prior - q * r == pytest.approx(0.0, abs=1e-12)
+    assert float(steady_gain(jnp.asarray(1.0), jnp.asarray(0.0))) == 1.0  # no noise
+    assert float(steady_gain(jnp.asarray(0.0), jnp.asarray(1.0))) == 0.0  # no drift
+
+
+def _run(z: np.ndarray, *, memory: float, prior=None):
+    z = jnp.asarray(z)
+    ok = jnp.ones(z.shape[1:], bool)
+
+    def body(est, zk):
+        est = estimator_update(est, zk, ok, memory=jnp.asarray(memory))
+        return est, (est.d, est.gain)
+
+    init = estimator_init(z[0], None if prior is None else jnp.full(z.shape[1:], prior))
+    _, (d, gain) = jax.lax.scan(body, init, z)
+    return np.asarray(d), np.asarray(gain)
+
+
+def test_a_constant_bias_is_taken_exactly_without_noise():
+    d, gain = _run(np.full((40, 3, 2), 0.37), memory=50.0)
+    assert np.all(d == 0.37) and np.all(gain == 1.0)  # R̂ = 0: K = 1 from the first sample
+
+
+def test_white_noise_on_a_drifting_bias_gives_near_optimal_error():
+    """Bias random walk (q = 1e-4) seen through white noise (R = 1e-2), 20,000 steps
+    of 8 independent rows: the bank picks a gain within a factor 2 of the Kalman gain
+    K* = 0.095 of (q, R), and the bias error's variance is within 15 % of the optimal
+    filter's posterior variance K* R."""
+    rng = np.random.default_rng(0)
+    q, r, steps, rows = 1e-4, 1e-2, 20_000, 8
+    bias = np.cumsum(rng.normal(0, np.sqrt(q), (steps, rows, 1)), axis=0)
+    z = bias + rng.normal(0, np.sqrt(r), (steps, rows, 1))
+    d, gain = _run(z, memory=500.0)
+    k_opt = float(steady_gain(jnp.asarray(q), jnp.asarray(r)))
+    tail = slice(steps // 4, None)
+    assert k_opt / 2 <= np.median(gain[tail]) <= 2 * k_opt
+    err_var = np.var(d[tail] - bias[tail])
+    assert k_opt * r <= err_var * 1.02 and err_var == pytest.approx(k_opt * r, rel=0.15)
+
+
+def test_white_noise_on_a_constant_bias_is_averaged_by_the_slowest_gain():
+    """Constant bias + white noise (σ unknown), a memory of 1,000 steps: the slowest
+    bank member (K = 1/128) has the least innovation variance, and the bias error's
+    variance is the fixed-gain filter's K R / (2 − K) (to 10 %)."""
+    rng = np.random.default_rng(1)
+    sigma, steps = 0.1, 40_000
+    z = 0.5 + rng.normal(0, sigma, (steps, 4, 1))
+    d, gain = _run(z, memory=1000.0)
+    tail = slice(steps // 4, None)
+    assert np.median(gain[tail]) == 1 / 128
+    k = gain[tail].mean()
+    assert np.var(d[tail]) == pytest.approx(k * sigma**2 / (2 - k), rel=0.1)
+    assert abs(d[tail].mean() - 0.5) < 3 * sigma * np.sqrt(k / (2 - k))
+
+
+def test_a_known_noise_variance_starts_the_filter_slow_and_data_speed_it_up():
+    """With R₀ = 0.04 known, a residual that jumps to 1 is first trusted little (the
+    slowest gains' innovation variances are the least), then, as the jump stays,
+    ever more: the filter has the new bias within ten steps."""
+    d, gain = _run(np.full((60, 2, 1), 1.0), memory=50.0, prior=0.04)
+    assert gain[0, 0, 0] == pytest.approx(1 / 50)
+    assert d[0, 0, 0] == pytest.approx(1 / 50)
+    assert gain[2, 0, 0] >= 0.25 and abs(d[12, 0, 0] - 1.0) < 1e-3
+
+
+def _offset_plant(offset: float) -> Plant:
+    return Plant.from_local(
+        Graph.ring(4), lambda y, phi, u: 0.5 * y + 0.1 * phi.sum(1) + u + offset,
+        n=1, m=1, u_bounds=(-3, 3), check=False,  # an offset at 0: not A2, on purpose
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("feedback", ["measured", "predicted"])
+def test_the_closed_loop_removes_a_constant_model_error(feedback):
+    """The model misses a constant 0.2 in every agent: the paper's law keeps a
+    steady error, the Kalman compensation removes it (to rounding)."""
+    model, plant = _offset_plant(0.0), _offset_plant(0.2)
+    ref = iddc.reference.sine(120, 4, 1, amplitude=0.5, period=30.0)
+    kal = iddc.IDDOTTC(model, c=-0.3, feedback=feedback, compensation="kalman",
+                       dtype=jnp.float64)  # fmt: skip
+    paper = iddc.IDDOTTC(model, c=-0.3, feedback=feedback, dtype=jnp.float64)
+    e_kal = iddc.simulate(plant, kal, ref, 120).metrics(skip=60)["overall"]["steady_rmse"]
+    e_paper = iddc.simulate(plant, paper, ref, 120).metrics(skip=60)["overall"]["steady_rmse"]
+    assert e_paper > 1e-2
+    assert e_kal < 1e-9
+
+
+@pytest.mark.parametrize(
+    ("kw", "match"),
+    [
+        ({"compensation": "kalmann"}, "compensation must be None, 'residual' or 'kalman'"),
+        ({"compensation": "kalman", "memory": 1.0}, "memory must be a number > 1"),
+        ({"compensation": "kalman", "noise_std": -0.1}, "noise_std must be None or finite"),
+        ({"compensation": "kalman", "noise_std": [0.1, 0.2]}, r"one per agent \(4,\)"),
+    ],
+)
+def test_bad_estimator_options_are_refused(kw, match):
+    with pytest.raises(ParameterError, match=match):
+        iddc.IDDOTTC(_offset_plant(0.0), **kw)

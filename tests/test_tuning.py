@@ -1,0 +1,67 @@
+"""iddc.tune: the seeded search that makes the peers fair."""
+
+from __future__ import annotations
+
+import pytest
+
+import iddc
+from iddc import benchmarks
+from iddc._errors import ParameterError
+from iddc.tuning import SPACES, TUNING_SEED
+
+
+@pytest.fixture(scope="module")
+def ring():
+    plant = benchmarks.make("ring4_siso", noise_std=0.016)  # 1 % of the reference range
+    return plant, benchmarks.default_reference("ring4_siso", 150)
+
+
+def test_tuned_mfac_beats_its_defaults_and_the_search_is_reproducible(ring):
+    plant, ref = ring
+    res = iddc.tune("mfac", plant, ref, trials=12)
+    assert res.seed == TUNING_SEED and res.kind == "mfac" and len(res.trials) == 12
+    assert res.trials[0][0] == {} and res.trials[0][1] == res.default  # defaults first
+    assert res.score < 0.7 * res.default  # MFAC's textbook defaults are far from tuned
+    for name, (lo, hi, _) in SPACES["mfac"].items():
+        assert lo <= res.best[name] <= hi
+    again = iddc.tune("mfac", plant, ref, trials=12)
+    assert again.best == res.best and again.score == res.score
+    # the tuned values work on an evaluation seed too
+    tuned = iddc.simulate(plant, iddc.MFAC(plant, **res.best), ref, 150, seed=0)
+    default = iddc.simulate(plant, iddc.MFAC(plant), ref, 150, seed=0)
+    assert tuned.metrics()["overall"]["steady_rmse"] < default.metrics()["overall"]["steady_rmse"]
+
+
+def test_fixed_options_stay_and_the_result_is_json_ready(ring):
+    plant, ref = ring
+    res = iddc.tune("pid", plant, ref, trials=6, base={"kd": 0.0}, fixed={"kd"})
+    assert all(opts["kd"] == 0.0 for opts, _ in res.trials)
+    d = res.to_dict()
+    assert d["best"] == res.best and len(d["trials"]) == 6
+
+
+@pytest.mark.parametrize(
+    ("args", "kw", "match"),
+    [
+        (("lqr",), {}, "cannot tune controller kind 'lqr'"),
+        (("mfac",), {"trials": 0}, "trials must be an integer >= 1"),
+        (("one_step",), {}, "needs the learned model"),
+    ],
+)
+def test_bad_tuning_requests_are_refused(ring, args, kw, match):
+    plant, ref = ring
+    with pytest.raises(ParameterError, match=match):
+        iddc.tune(*args, plant, ref, **kw)
+
+
+def test_the_benchmark_tunes_the_peers_and_records_what_they_ran_with():
+    from iddc.bench import control_quality
+
+    res = control_quality(plants=["ring4_siso"], controllers=["mfac", "paper"], seeds=1,
+                          steps=60, data_steps=300, epochs=1, tune=True, tune_trials=4)  # fmt: skip
+    by = {c["controller"]: c for c in res["cells"]}
+    plant = benchmarks.make("ring4_siso")
+    ref = benchmarks.default_reference("ring4_siso", 60)
+    assert by["mfac"]["options"] == iddc.tune("mfac", plant, ref, trials=4).best
+    assert by["paper"]["options"]["feedback"] == "predicted"  # not tuned: the paper's
+    assert res["config"]["tune"] is True
