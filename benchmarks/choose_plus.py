@@ -41,8 +41,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=2)
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--noise", default="0,0.01,0.05,change")
+    ap.add_argument("--candidates", default=None, help=f"subset of {list(CANDIDATES)}")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
+
+    import jax
 
     import iddc
     from iddc import benchmarks
@@ -50,6 +53,10 @@ def main(argv: list[str] | None = None) -> int:
 
     plants = args.plants.split(",") if args.plants else benchmarks.names()
     noises = args.noise.split(",")
+    chosen = args.candidates.split(",") if args.candidates else list(CANDIDATES)
+    bad = [c for c in chosen if c not in CANDIDATES]
+    if bad:
+        ap.error(f"unknown candidates {bad}; valid: {list(CANDIDATES)}")
     cells: list[dict[str, Any]] = []
     t0 = time.perf_counter()
     for name in plants:
@@ -64,7 +71,8 @@ def main(argv: list[str] | None = None) -> int:
             for seed in range(args.seeds):
                 model = iddc.fit(iddc.excite(plant, 3000, seed=seed), seed=seed, quiet=True)
                 row = {}
-                for label, kw in CANDIDATES.items():
+                for label in chosen:
+                    kw = CANDIDATES[label]
                     ctrl = iddc.IDDOTTC(model, c=c, **kw)
                     traj = iddc.simulate(plant, ctrl, ref, args.steps, seed=seed,
                                          plant_change=change)  # fmt: skip
@@ -73,19 +81,20 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{name:14s} {cond:6s} seed {seed}: "
                       + ", ".join(f"{k} {v:.3g}" for k, v in row.items()),
                       file=sys.stderr, flush=True)  # fmt: skip
+        jax.clear_caches()  # a new plant's programs are new: drop the old (memory maps)
     table: dict[tuple[str, str], dict[str, Any]] = {}
     for cell in cells:
         key = (cell["plant"], cell["noise"])
-        for label in CANDIDATES:
+        for label in chosen:
             table.setdefault(key, {}).setdefault(label, []).append(cell[label])
     mean = {k: {lab: float(np.mean(v)) for lab, v in row.items()} for k, row in table.items()}
-    print("| plant | noise | " + " | ".join(CANDIDATES) + " |")
-    print("|---|---" + "|---" * len(CANDIDATES) + "|")
+    print("| plant | noise | " + " | ".join(chosen) + " |")
+    print("|---|---" + "|---" * len(chosen) + "|")
     for (name, noise), row in mean.items():
         best = min(row.values())
         print(f"| {name} | {noise} | " + " | ".join(
             f"**{v:.3g}**" if v == best else f"{v:.3g}" for v in row.values()) + " |")  # fmt: skip
-    worst = {lab: max(row[lab] / min(row.values()) for row in mean.values()) for lab in CANDIDATES}
+    worst = {lab: max(row[lab] / min(row.values()) for row in mean.values()) for lab in chosen}
     print("\nworst ratio to the best candidate over all cells: "
           + ", ".join(f"{k} {v:.2f}" for k, v in sorted(worst.items(), key=lambda kv: kv[1])))
     print(f"({time.perf_counter() - t0:.0f} s)")

@@ -20,7 +20,10 @@ samples, the plant's default reference, no plant change):
 Every condition runs on every suite plant with several seeds; the result is one
 table per condition of steady RMSE (mean over seeds) for ``paper``, ``plus``,
 feed-forward, the one-step inverse with and without residual compensation, MFAC,
-PID and the oracle. Used by ``benchmarks/robustness.py``.
+PID and the oracle. The peers are tuned (:func:`iddc.tune` on the tuning seed, never
+an evaluation seed): MFAC and PID once per plant and condition, the residual filter of
+the one-step inverse per fitted model; every cell records the options it ran with.
+Used by ``benchmarks/robustness.py``.
 """
 
 from __future__ import annotations
@@ -46,6 +49,9 @@ CONDITIONS: dict[str, dict[str, Any]] = {
     "sine": {"reference": "sine"},
 }
 _BASE = {"noise": 0.01, "data_steps": 3000, "change": None, "reference": "default"}
+
+#: result label -> the tuned kind whose options it ran with
+_TUNED_AS = {"one_step+res": "one_step", "mfac": "mfac", "pid": "pid"}
 
 ROBUST_CONTROLLERS = (
     "paper", "plus", "feedforward", "one_step", "one_step+res", "mfac", "pid", "oracle",
@@ -85,7 +91,7 @@ def _reference(kind: str, name: str, steps: int, opts: dict[str, Any]) -> np.nda
     return reference.sine(steps, N, n, amplitude=0.6 * amp, period=40.0, phase_step=0.5)
 
 
-def _controllers(model: Any, plant: Any, c: float) -> dict[str, Any]:
+def _controllers(model: Any, plant: Any, c: float, tuned: dict[str, dict]) -> dict[str, Any]:
     from .control.baselines import MFAC, PID, FeedForward, OneStepInverse, Oracle
     from .control.iddottc import IDDOTTC
 
@@ -94,9 +100,9 @@ def _controllers(model: Any, plant: Any, c: float) -> dict[str, Any]:
         "plus": IDDOTTC.plus(model, c=c),
         "feedforward": FeedForward(model),
         "one_step": OneStepInverse(model),
-        "one_step+res": OneStepInverse(model, compensation="residual"),
-        "mfac": MFAC(plant),
-        "pid": PID(plant),
+        "one_step+res": OneStepInverse(model, **tuned["one_step"]),
+        "mfac": MFAC(plant, **tuned["mfac"]),
+        "pid": PID(plant, **tuned["pid"]),
         "oracle": Oracle(plant),
     }
 
@@ -108,6 +114,7 @@ def robustness(
     seeds: int = 5,
     steps: int = 300,
     epochs: int = 200,
+    tune_trials: int = 16,
     log: Callable[[str], None] = lambda msg: None,
 ) -> dict[str, Any]:
     """Run the experiments; returns ``{"cells": [...], "tables": {condition: {plant:
@@ -118,6 +125,7 @@ def robustness(
     from .data import excite
     from .model import fit
     from .simulation import simulate
+    from .tuning import tune
 
     plants = list(plants or benchmarks.names())
     conds = list(conditions or CONDITIONS)
@@ -133,23 +141,30 @@ def robustness(
             spec = {**_BASE, **CONDITIONS[cond]}
             plant = benchmarks.make(name, noise_std=spec["noise"] * span, **opts)
             ref = _reference(spec["reference"], name, steps, opts)
+            # the peers tuned once per plant and condition on the tuning seed (the
+            # one-step inverse per model, below); IDDOTTC's presets are not tuned
+            tuned = {k: tune(k, plant, ref, steps=steps, trials=tune_trials).best
+                     for k in ("mfac", "pid")}  # fmt: skip
             for seed in range(seeds):
                 model = fit(excite(plant, spec["data_steps"], seed=seed), epochs=epochs,
                             seed=seed, quiet=True)  # fmt: skip
+                tuned["one_step"] = tune("one_step", plant, ref, model=model, steps=steps,
+                                         trials=tune_trials).best  # fmt: skip
                 change = None
                 if spec["change"] is not None:
                     change = (steps // 2, changed_plant(plant, spec["change"]))
-                for label, ctrl in _controllers(model, plant, info.c).items():
+                for label, ctrl in _controllers(model, plant, info.c, tuned).items():
                     traj = simulate(plant, ctrl, ref, steps, seed=seed, plant_change=change)
                     m = traj.metrics()
                     cells.append({"plant": name, "condition": cond, "seed": seed,
                                   "controller": label, "status": m["status"],
-                                  "steady_rmse": m["overall"]["steady_rmse"]})  # fmt: skip
-                # Every cell compiles new programs; without this a long run exhausts
-                # the process's memory maps (vm.max_map_count) after ~30 cells.
-                jax.clear_caches()
+                                  "steady_rmse": m["overall"]["steady_rmse"],
+                                  "options": tuned.get(_TUNED_AS.get(label, ""), {})})  # fmt: skip
                 log(f"{name:14s} {cond:9s} seed {seed}: " + ", ".join(
                     f"{c['controller']} {c['steady_rmse']:.3g}" for c in cells[-8:]))  # fmt: skip
+        # programs are shared within a plant (compile once); a new plant's are new, so
+        # the old ones go (a long run otherwise exhausts the memory maps)
+        jax.clear_caches()
     return {"cells": cells, "tables": _tables(cells), "config": {
         "plants": plants, "conditions": conds, "seeds": seeds, "steps": steps,
         "epochs": epochs}}  # fmt: skip

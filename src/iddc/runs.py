@@ -29,7 +29,6 @@ import dataclasses
 import datetime as _dt
 import hashlib
 import json
-import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -39,6 +38,7 @@ import numpy as np
 
 from ._errors import ConfigError, IDDCError, ParameterError
 from ._io import atomic_write_text
+from ._run_parts import controller_options, monitor_options, precompile
 from .config import RunConfig, load_plant
 
 __all__ = ["RunFolder", "RunResult", "build_reference", "new_run_dir", "run_pipeline"]
@@ -258,7 +258,7 @@ def run_pipeline(
 
     warmers = []
     if need_model and not folder.fresh("model", d_model):
-        warmers = _precompile(config, plant, ref)  # compiles while the model trains
+        warmers = precompile(config, plant, ref)  # compiles while the model trains
     if need_model:
         stage("model", d_model, ["model.npz"], do_model)
         model = Model.load(folder.path / "model.npz", graph=plant.graph)
@@ -276,7 +276,7 @@ def run_pipeline(
     traj_digests = []
     tuned: dict[str, dict[str, Any]] = {}
     for i, spec in enumerate(config.controllers):
-        options = _controller_options(config, spec)
+        options = controller_options(config, spec)
         upstream = d_model if CONTROLLERS[spec.kind][1] else _digest(plant_id)
         if config.tune.enabled and spec.kind in config.tune.kinds:
             trel = f"tuning/{spec.name}.json"
@@ -326,7 +326,7 @@ def run_pipeline(
             d_mon = _digest(_VERSION, "monitor", d_ctrl)
 
             def do_monitor(traj: Any = traj, options: dict = options, mrel: str = mrel) -> None:
-                rep = theorem2_monitor(plant, traj, **_monitor_options(options))
+                rep = theorem2_monitor(plant, traj, **monitor_options(options))
                 atomic_write_text(folder.path / mrel, json.dumps(rep.to_dict()))
 
             stage(f"monitor:{spec.name}", d_mon, [mrel], do_monitor)
@@ -380,70 +380,6 @@ def run_pipeline(
         path=folder.path, metrics=metrics, monitors=monitors, reused=reused, redone=redone,
         seconds=time.perf_counter() - t_start, figures=figures,
     )  # fmt: skip
-
-
-def _controller_options(config: RunConfig, spec: Any) -> dict[str, Any]:
-    """The controller's keyword options: IDDOTTC gets the suite plant's suggested c
-    (unless set) and its config name as label."""
-    from . import benchmarks
-
-    options = dict(spec.options)
-    if spec.kind == "iddottc":
-        if "c" not in options and config.plant.name is not None:
-            options["c"] = benchmarks.info(config.plant.name).c
-        options["label"] = spec.name
-    return options
-
-
-def _monitor_options(options: dict[str, Any]) -> dict[str, Any]:
-    """The Theorem 2 monitor's β and norm for an IDDOTTC run with these options."""
-    return {"beta": float(options.get("beta", 0.5)), "norm": str(options.get("norm", "global"))}
-
-
-def _precompile(config: RunConfig, plant: Any, ref: np.ndarray) -> list[threading.Thread]:
-    """Compile every closed loop (and the Theorem 2 monitor) in two background threads,
-    with an untrained model of the configured architecture, while the main thread
-    fits the model.
-
-    Programs depend on shapes, not values (a model is a pytree of parameter leaves),
-    so the real runs afterwards find them compiled; on two cores this hides most of
-    the compilation behind the fit. Failures here are ignored: the real stage meets
-    (and reports) them again.
-    """
-    from .control._registry import make_controller
-    from .control.iddottc import theorem2_monitor
-    from .model import Model
-    from .simulation import simulate
-
-    try:
-        model = Model.untrained(
-            plant.graph, plant.n, plant.m, u_bounds=(plant.u_lower, plant.u_upper),
-            hidden=tuple(config.model.hidden), activation=config.model.activation,
-        )  # fmt: skip
-    except IDDCError:
-        return []
-    specs = [(spec, _controller_options(config, spec)) for spec in config.controllers]
-
-    def work(group: list[tuple[Any, dict[str, Any]]]) -> None:
-        for spec, options in group:
-            try:
-                ctrl = make_controller(spec.kind, model=model, plant=plant, options=options)
-                traj = simulate(plant, ctrl, ref, config.steps, seed=config.seed)
-                if spec.kind == "iddottc" and config.monitor and traj.steps == config.steps:
-                    theorem2_monitor(plant, traj, **_monitor_options(options))
-            except Exception:
-                pass
-
-    heavy = [s for s in specs if s[0].kind == "iddottc"]
-    # the feed-forward law runs IDDOTTC's program for Û*: compiled last, so that the
-    # heavy thread has compiled that program by then (two threads compiling one
-    # program both pay for it)
-    light = sorted((s for s in specs if s[0].kind != "iddottc"),
-                   key=lambda s: s[0].kind == "feedforward")  # fmt: skip
-    threads = [threading.Thread(target=work, args=(g,), daemon=True) for g in (heavy, light) if g]
-    for thread in threads:
-        thread.start()
-    return threads
 
 
 def _jsonable(obj: Any) -> Any:

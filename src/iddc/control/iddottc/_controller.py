@@ -55,7 +55,7 @@ from .._base import Controller, Observation, hyper
 from .._solvers import chebyshev_nodes
 from ._compensation import compensated_reference_input, filtered_residual
 from ._contraction import contraction_target, matrix_norm
-from ._estimator import EstimatorState, estimator_init, estimator_update
+from ._estimator import PRIOR_SAMPLES, EstimatorState, estimator_init, estimator_update
 from ._gain import gain, initial_gain, midpoint, predicted_input
 from ._law import control_input, freeze_gain
 from ._mean_value import (
@@ -372,24 +372,25 @@ class IDDOTTC(Controller):
 
     @classmethod
     def plus(cls, model: AgentMap, **overrides: Any) -> IDDOTTC:
-        """The best combination measured (see the README): the paper's law with
-        measured feedback and residual compensation (ALGORITHM.md §6), the residual
-        filtered with ``residual_filter=0.8``.
+        """The recommended law: the paper's, with measured feedback and the
+        noise-aware, offset-free bias filter (``compensation="kalman"``, memory 50
+        steps, :mod:`._estimator`): the model error's bias is removed, the sample's
+        noise is kept out of the input as far as the data say it is noise.
 
-        The filter was chosen on ``ring4_siso``, ``coupled_mimo`` and
-        ``mfac_net_siso`` (seed 0, 300 steps): at 1 % and 5 % measurement noise it
-        cut the steady RMSE by 1.7–8× against the unfiltered residual (which feeds
-        each sample's noise straight back), for a small loss without noise (steady
-        RMSE 4e-4 → 1e-3 on ``ring4_siso``, where the oracle is at 1e-8).
-        Under measurement noise :meth:`paper` (predicted timing, no measurement in
-        the input) is often the more robust choice: see the README's robustness
-        headline (5 seeds, every suite plant).
+        Chosen by ``benchmarks/choose_plus.py`` (every suite plant × noise 0, 1,
+        5 % of the reference range, and a plant change at 1 % × 2 seeds; the table
+        is in ``benchmarks/results/choose_plus.md``) as the candidate whose worst
+        ratio to the best candidate of each cell is least (1.59, against 1.82 for
+        memory 25, 2.19 for 100, 4.43 for the earlier preset, a residual filtered at
+        0.8, and 39.6 for :meth:`paper`). Against the paper's law it is 3.4–25×
+        better without noise and 1.3–3.7× after the plant change, and within 7 %
+        of it at 1 and 5 % noise (better on most plants); the earlier preset was
+        up to 3.5× worse than the paper under noise.
         """
         kwargs: dict[str, Any] = {
             "feedback": "measured",
             "norm": "global",
-            "compensation": "residual",
-            "residual_filter": 0.8,
+            "compensation": "kalman",
             "label": "plus",
         }
         kwargs.update(overrides)
@@ -496,7 +497,8 @@ class IDDOTTC(Controller):
             y_hat=y0,
             residual=jnp.zeros_like(y0),
             estimator=estimator_init(
-                y0, self._prior_var if self._noise_var is None else self._noise_var
+                y0, self._prior_var if self._noise_var is None else self._noise_var,
+                jnp.minimum(PRIOR_SAMPLES / self.memory, 1.0),
             ),
             u_star_prev=u_star[0],
             adapt=adapt_init(self.adaptation, self.model),

@@ -41,8 +41,9 @@ is kept ≥ 1/``memory``.
 
 Before any sample every S is 0 and the gain is 1 (the first residual is taken as it
 is). With a noise variance R₀ known beforehand, the statistics start instead from
-one memory's worth of white noise of that variance (``S_m = 2 R₀ / (2 − K_m)``, the
-value for q = 0, R = R₀): a slow filter until the run's own samples say otherwise.
+white noise of that variance (``S_m = 2 R₀ / (2 − K_m)``, the value for q = 0,
+R = R₀) with the weight of ``PRIOR_SAMPLES`` = 10 samples: a slow filter for the
+first few steps, until the run's own samples say otherwise.
 R₀ is the sensor noise the user gives (``noise_std``), else the model's one-step
 error on its fit's held-out data (the validation RMSE per agent and output).
 
@@ -60,6 +61,9 @@ import jax.numpy as jnp
 
 __all__ = ["EstimatorState", "estimator_init", "estimator_update", "steady_gain"]
 
+
+#: The weight, in samples, of a known noise variance in the initial statistics.
+PRIOR_SAMPLES = 10.0
 
 #: The bank's gains K_m = 2^−m, m = 0 … 7.
 BANK = tuple(2.0**-m for m in range(8))
@@ -81,13 +85,16 @@ def _bank(dtype: jnp.dtype) -> jax.Array:
     return jnp.asarray(BANK, dtype)[:, None, None]
 
 
-def estimator_init(like: jax.Array, prior_var: jax.Array | None = None) -> EstimatorState:
+def estimator_init(
+    like: jax.Array, prior_var: jax.Array | None = None, prior_weight: jax.Array | float = 1.0
+) -> EstimatorState:
     """The state before any sample: d̂ = 0 (``like`` (N, n) gives the shape and dtype).
 
     ``prior_var`` (N, n): a noise variance R₀ known beforehand (the sensor's, or the
-    model's one-step error on held-out data), taken as one memory's worth of white
-    noise of that variance (``S_m = 2 R₀ / (2 − K_m)``) until the run's own samples
-    replace it; None: no statistics (the gain is 1 at the first sample).
+    model's one-step error on held-out data), taken as ``prior_weight`` of the
+    averages' total weight (1: a whole memory) of white noise of that variance
+    (``S_m = 2 R₀ / (2 − K_m)``) until the run's own samples replace it; None: no
+    statistics (the gain is 1 at the first sample).
     """
     z = jnp.zeros_like(like)
     bank_d = jnp.zeros((len(BANK), *like.shape), like.dtype)
@@ -95,8 +102,8 @@ def estimator_init(like: jax.Array, prior_var: jax.Array | None = None) -> Estim
         return EstimatorState(z, bank_d, bank_d, z, jnp.ones_like(like))
     var = jnp.broadcast_to(jnp.asarray(prior_var, like.dtype), like.shape)
     k = _bank(like.dtype)
-    return EstimatorState(z, bank_d, 2.0 * var / (2.0 - k), jnp.ones_like(like),
-                          jnp.ones_like(like))  # fmt: skip
+    w = jnp.full_like(like, prior_weight)
+    return EstimatorState(z, bank_d, w * 2.0 * var / (2.0 - k), w, jnp.ones_like(like))
 
 
 def steady_gain(q: jax.Array, r: jax.Array) -> jax.Array:
