@@ -206,3 +206,17 @@ def test_a_host_callback_in_the_plant_selects_the_python_loop() -> None:
     plant = iddc.Plant(iddc.Graph.ring(3), 1, 1, step, u_bounds=(-1, 1), check=False)
     assert not _rollout.can_compile(plant, jnp.float32)
     assert _rollout.can_compile(ring3(), jnp.float32)
+
+
+def test_the_precompiled_untrained_model_serves_the_fitted_one(ring4) -> None:
+    """``iddc run`` compiles every loop with an untrained model while the model
+    trains: the fitted one (which carries a validation report, the Kalman filter's
+    prior) must find those programs, for the paper's law and plus alike."""
+    plant, (m0, _), ref = ring4["plant"], ring4["models"], ring4["ref"]
+    untrained = iddc.Model.untrained(plant.graph, plant.n, plant.m, hidden=(8, 8),
+                                     u_bounds=(plant.u_lower, plant.u_upper))  # fmt: skip
+    for make in (lambda m: iddc.IDDOTTC(m, c=-0.3), lambda m: iddc.IDDOTTC.plus(m, c=-0.3)):
+        iddc.simulate(plant, make(untrained), ref, 40)
+        with new_programs() as count:
+            assert iddc.simulate(plant, make(m0), ref, 40).ok
+        assert count["n"] == 0

@@ -57,11 +57,11 @@ def test_bad_tuning_requests_are_refused(ring, args, kw, match):
 def test_the_benchmark_tunes_the_peers_and_records_what_they_ran_with():
     from iddc.bench import control_quality
 
-    res = control_quality(plants=["ring4_siso"], controllers=["mfac", "paper"], seeds=1,
+    res = control_quality(plants=["ring4_siso"], controllers=["mfac", "pid"], seeds=1,
                           steps=60, data_steps=300, epochs=1, tune=True, tune_trials=4)  # fmt: skip
     by = {c["controller"]: c for c in res["cells"]}
     plant = benchmarks.make("ring4_siso")
     ref = benchmarks.default_reference("ring4_siso", 60)
     assert by["mfac"]["options"] == iddc.tune("mfac", plant, ref, trials=4).best
-    assert by["paper"]["options"]["feedback"] == "predicted"  # not tuned: the paper's
+    assert by["pid"]["options"] == iddc.tune("pid", plant, ref, trials=4).best
     assert res["config"]["tune"] is True

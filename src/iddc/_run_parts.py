@@ -54,7 +54,15 @@ def precompile(config: RunConfig, plant: Any, ref: np.ndarray) -> list[threading
         )  # fmt: skip
     except IDDCError:
         return []
-    specs = [(spec, controller_options(config, spec)) for spec in config.controllers]
+    from .tuning import base_options
+
+    def warm_options(spec: Any) -> dict[str, Any]:  # the tuned runs' program, if tuned
+        options = controller_options(config, spec)
+        if config.tune.enabled and spec.kind in config.tune.kinds:
+            options = base_options(spec.kind, options)
+        return options
+
+    specs = [(spec, warm_options(spec)) for spec in config.controllers]
 
     def work(group: list[tuple[Any, dict[str, Any]]]) -> None:
         for spec, options in group:

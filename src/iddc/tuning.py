@@ -36,7 +36,7 @@ import numpy as np
 
 from ._errors import IDDCError, ParameterError
 
-__all__ = ["SPACES", "TUNING_SEED", "TuneResult", "tune"]
+__all__ = ["SPACES", "TUNING_SEED", "TuneResult", "base_options", "tune"]
 
 #: The noise seed of every tuning run (evaluation runs use seeds 0, 1, 2, …).
 TUNING_SEED = 7919
@@ -74,6 +74,16 @@ class TuneResult:
             "default": clean(self.default), "seed": self.seed, "seconds": self.seconds,
             "trials": [{"options": o, "score": clean(s)} for o, s in self.trials],
         }  # fmt: skip
+
+
+def base_options(kind: str, options: dict[str, Any]) -> dict[str, Any]:
+    """The fixed options a tuning of ``kind`` starts from: ``options`` with what the
+    search needs switched on (the one-step inverse's residual compensation, whose
+    filter it tunes)."""
+    out = dict(options)
+    if kind == "one_step":
+        out.setdefault("compensation", "residual")
+    return out
 
 
 def _sample(space: dict[str, tuple[float, float, str]], rng: np.random.Generator) -> dict:
@@ -135,9 +145,7 @@ def tune(
         raise ParameterError(f"tuning {kind!r} needs the learned model (model=...)")
     ref = np.asarray(reference, float)
     horizon = ref.shape[0] - 2 if steps is None else int(steps)
-    base = dict(base or {})
-    if kind == "one_step":
-        base.setdefault("compensation", "residual")
+    base = base_options(kind, base or {})
     space = {k: v for k, v in SPACES[kind].items() if k not in set(fixed)}
     sign = 1.0
     if kind == "iddottc":

@@ -212,7 +212,7 @@ class IDDOTTC(Controller):
     residual_filter: jax.Array
     memory: jax.Array
     _noise_var: jax.Array | None
-    _prior_var: jax.Array | None
+    _prior_var: jax.Array
     adaptation: str | None = eqx.field(static=True)
     forgetting: jax.Array
     adapt_rate: jax.Array
@@ -711,16 +711,17 @@ def _real(v: Any) -> float | None:
     return float(v)
 
 
-def _validation_variance(model: Any, n_agents: int, n: int, dtype: Any) -> jax.Array | None:
+def _validation_variance(model: Any, n_agents: int, n: int, dtype: Any) -> jax.Array:
     """The model's one-step error variance per agent and output on its fit's held-out
-    data (None for a model without that report, e.g. a plant)."""
+    data; NaN where there is none (e.g. a plant as the model, or an untrained one):
+    always an array, so that fitted and unfitted models share one program."""
+    var = np.full((n_agents, n), np.nan)
     try:
         rmse = np.asarray(model.validation["one_step_rmse"], dtype=float)
     except (AttributeError, KeyError, TypeError, ValueError):
-        return None
-    if rmse.shape not in ((n_agents, n), (n_agents,)) or not np.all(np.isfinite(rmse)):
-        return None
-    var = np.broadcast_to((rmse**2).reshape(n_agents, -1), (n_agents, n))
+        rmse = None
+    if rmse is not None and rmse.shape in ((n_agents, n), (n_agents,)):
+        var = np.broadcast_to((rmse**2).reshape(n_agents, -1), (n_agents, n)).copy()
     return jnp.asarray(var.astype(dtype))
 
 

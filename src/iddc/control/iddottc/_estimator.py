@@ -93,17 +93,19 @@ def estimator_init(
     ``prior_var`` (N, n): a noise variance R₀ known beforehand (the sensor's, or the
     model's one-step error on held-out data), taken as ``prior_weight`` of the
     averages' total weight (1: a whole memory) of white noise of that variance
-    (``S_m = 2 R₀ / (2 − K_m)``) until the run's own samples replace it; None: no
-    statistics (the gain is 1 at the first sample).
+    (``S_m = 2 R₀ / (2 − K_m)``) until the run's own samples replace it; None (or
+    NaN in a row): no statistics (the gain is 1 at the first sample).
     """
     z = jnp.zeros_like(like)
     bank_d = jnp.zeros((len(BANK), *like.shape), like.dtype)
     if prior_var is None:
         return EstimatorState(z, bank_d, bank_d, z, jnp.ones_like(like))
     var = jnp.broadcast_to(jnp.asarray(prior_var, like.dtype), like.shape)
+    known = jnp.isfinite(var)  # NaN: no prior for that row
     k = _bank(like.dtype)
-    w = jnp.full_like(like, prior_weight)
-    return EstimatorState(z, bank_d, w * 2.0 * var / (2.0 - k), w, jnp.ones_like(like))
+    w = jnp.where(known, jnp.asarray(prior_weight, like.dtype), 0.0)
+    s = jnp.where(known, w * 2.0 * jnp.where(known, var, 0.0) / (2.0 - k), 0.0)
+    return EstimatorState(z, bank_d, s, w, jnp.ones_like(like))
 
 
 def steady_gain(q: jax.Array, r: jax.Array) -> jax.Array:
