@@ -151,7 +151,8 @@ class IDDOTTC(Controller):
         the last measured error, low-pass filtered by ``residual_filter``.
         ``"kalman"``: a bias Kalman filter whose gain follows the noise and drift
         it measures (:mod:`._estimator`); the filtered output ỹ(k) then stands in
-        for the measurement wherever the law reads one.
+        for the measurement as the law's feedback and in (49) (E(k) and the
+        regressors stay measured).
     residual_filter : float in [0, 1)
         First-order filter of the residual (0: none), for noisy measurements.
     noise_std : float, array (N,) or (N, n), or None
@@ -557,7 +558,6 @@ class IDDOTTC(Controller):
             y_hat = jnp.where(k >= 1, f_prev + state.residual, y)
             y_law = jnp.where(k >= 1, f_prev + residual, y)
         r_used = residual if self.feedback == "measured" else state.residual
-        y_law = y_law if self.compensation == "kalman" else y
         y_fb = y_law if self.feedback == "measured" else y_hat
 
         # (39), (40), (49): α̂(k−1) against Y(k) (measured mode, and k−1 = 0) or Ŷ(k),
