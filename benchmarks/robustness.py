@@ -49,6 +49,19 @@ def main(argv: list[str] | None = None) -> int:
             print(f"| {plant} | {g['plus_vs_best_baseline']:.3g} | {g['plus_vs_oracle']:.3g} | "
                   f"{g['paper_vs_feedforward']:.3g} |")  # fmt: skip
     res["goal"] = goal
+    rec = [c for c in res["cells"] if "recovery_steps" in c]
+    if rec:
+        print("\n## change: steps until the error is back within 2 × its pre-change steady "
+              "RMSE (10-step RMS; worst over seeds, — = never)")
+        print("| plant | " + " | ".join(ROBUST_CONTROLLERS) + " |")
+        print("|---" * (len(ROBUST_CONTROLLERS) + 1) + "|")
+        for plant in dict.fromkeys(c["plant"] for c in rec):
+            row = []
+            for ctrl in ROBUST_CONTROLLERS:
+                vals = [c["recovery_steps"] for c in rec
+                        if c["plant"] == plant and c["controller"] == ctrl]  # fmt: skip
+                row.append("—" if not vals or None in vals else str(max(vals)))
+            print(f"| {plant} | " + " | ".join(row) + " |")
     res["seconds"] = time.perf_counter() - t0
     if args.json:
         from iddc._io import atomic_write_text

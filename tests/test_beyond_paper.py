@@ -123,3 +123,15 @@ def test_presets_and_bad_options():
         IDDOTTC(plant, adaptation="rls")
     with pytest.raises(ParameterError, match="adaptation must be"):
         IDDOTTC(plant, adaptation="kalman")
+
+
+def test_recovery_steps_counts_the_steps_back_to_twice_the_steady_error():
+    from iddc.robustness import recovery_steps
+
+    e = np.full((101, 2, 1), 0.01)
+    e[60:75] = 0.5  # the plant changes at 60; the error is back at 75
+    assert recovery_steps(e, 60, skip=10) == 15
+    e[60:] = 0.5  # never back
+    assert recovery_steps(e, 60, skip=10) is None
+    e[60:] = 0.015  # at once (≤ 2× before)
+    assert recovery_steps(e, 60, skip=10) == 0

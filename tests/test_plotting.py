@@ -245,6 +245,20 @@ def test_report(tmp_path, runs):
     assert "<pre>" in text and "—" in text
 
 
+def test_report_with_a_monitor_per_controller_and_tuned_peers(tmp_path, runs):
+    """What ``iddc run`` passes: one Theorem 2 summary per IDDOTTC law, and the
+    peers' tuned options inside their metrics."""
+    metrics = {name: t.metrics() for name, t in runs.items()}
+    metrics["mfac"]["tuned_options"] = {"rho": 0.8993, "lam": 0.04227}
+    rep = make_report().to_dict()
+    out = write_report(tmp_path / "r.html", title="run", metrics=metrics, figures={},
+                       monitor={"paper": rep, "plus": dict(rep, fraction=0.5)})  # fmt: skip
+    text = out.read_text(encoding="utf-8")
+    assert "<h3>paper</h3>" in text and "<h3>plus</h3>" in text
+    assert "80 %" in text and "50 %" in text  # both fractions
+    assert "Tuned peers" in text and "rho = 0.8993, lam = 0.04227" in text
+
+
 def test_format_number():
     assert format_number(None) == "—"
     assert format_number(float("nan")) == "—"

@@ -177,6 +177,16 @@ def _monitor_table(monitor: Any) -> str:
     return f"<table><tbody>{''.join(rows)}</tbody></table>"
 
 
+def _tuned_table(tuned: Mapping[str, Mapping[str, Any]]) -> str:
+    rows = []
+    for name, options in tuned.items():
+        text = ", ".join(f"{k} = {format_number(v) if isinstance(v, float) else v}"
+                         for k, v in options.items()) or "the defaults (best on the tuning seed)"
+        rows.append(f'<tr><td class="name">{_e(name)}</td><td>{_e(text)}</td></tr>')
+    return ("<table><thead><tr><th>controller</th><th>tuned options (seeded search on a "
+            "tuning seed)</th></tr></thead><tbody>" + "".join(rows) + "</tbody></table>")
+
+
 def _image_uri(path: Path) -> str:
     data = path.read_bytes()
     if data.startswith(_PNG):
@@ -211,7 +221,8 @@ def write_report(
     config_text : the resolved configuration, shown verbatim in a ``<pre>`` block.
     notes : free-text remarks, one list item each.
     monitor : the Theorem 2 summary (``Theorem2Report.to_dict()``, optionally with
-        ``beta``); its scalar entries are tabulated, its series left out.
+        ``beta``), or one per controller (name -> summary); the scalar entries are
+        tabulated, the series left out.
     max_agent_rows : largest number of agents in the per-agent table.
 
     Raises
@@ -242,9 +253,21 @@ def write_report(
     parts.append(_summary_table(metrics) if metrics else '<p class="note">No runs.</p>')
     parts.append("<h2>Steady RMSE per agent</h2>")
     parts.append(_per_agent_table(metrics, int(max_agent_rows)))
+    tuned = {n: m["tuned_options"] for n, m in metrics.items()
+             if isinstance(m.get("tuned_options"), Mapping)}  # fmt: skip
+    if tuned:
+        parts.append("<h2>Tuned peers</h2>")
+        parts.append(_tuned_table(tuned))
     if monitor is not None:
         parts.append("<h2>Theorem 2 monitor</h2>")
-        parts.append(_monitor_table(monitor))
+        if monitor and all(isinstance(v, Mapping) for v in monitor.values()) and not any(
+            k in monitor for _, k, _ in _MONITOR
+        ):  # one report per controller
+            for name, rep_ in monitor.items():
+                parts.append(f"<h3>{_e(name)}</h3>")
+                parts.append(_monitor_table(rep_))
+        else:
+            parts.append(_monitor_table(monitor))
     if figures:
         parts.append("<h2>Figures</h2>")
         for caption, fig_path in figures.items():

@@ -36,7 +36,7 @@ import numpy as np
 
 from ._errors import ParameterError
 
-__all__ = ["CONDITIONS", "ROBUST_CONTROLLERS", "changed_plant", "robustness"]
+__all__ = ["CONDITIONS", "ROBUST_CONTROLLERS", "changed_plant", "recovery_steps", "robustness"]
 
 CONDITIONS: dict[str, dict[str, Any]] = {
     "noise0": {"noise": 0.0},
@@ -68,6 +68,21 @@ def changed_plant(plant: Any, factor: float) -> Any:
         noise_std=plant.noise_std, name=f"{plant.name}*{factor:g}u", check=False,
         params=(plant, jnp.asarray(float(factor))),  # weakly typed, as a Python float
     )  # fmt: skip
+
+
+def recovery_steps(
+    error: np.ndarray, change_at: int, *, skip: int, window: int = 10, factor: float = 2.0
+) -> int | None:
+    """Steps after a plant change until the tracking error is back: the least r ≥ 0
+    with the RMS error over steps [change_at + r, change_at + r + window) at most
+    ``factor`` × the steady RMS error before the change (steps [skip, change_at)).
+    ``error`` (T + 1, N, n); None when it never comes back within the horizon."""
+    e2 = np.mean(np.asarray(error, float) ** 2, axis=(1, 2))
+    before = np.sqrt(np.mean(e2[skip:change_at]))
+    for r in range(e2.shape[0] - change_at - window + 1):
+        if np.sqrt(np.mean(e2[change_at + r : change_at + r + window])) <= factor * before:
+            return r
+    return None
 
 
 def _scaled_input_effect(y: Any, phi: Any, u: Any, params: Any) -> Any:
@@ -160,6 +175,10 @@ def robustness(
                                   "controller": label, "status": m["status"],
                                   "steady_rmse": m["overall"]["steady_rmse"],
                                   "options": tuned.get(_TUNED_AS.get(label, ""), {})})  # fmt: skip
+                    if change is not None and traj.ok:
+                        cells[-1]["recovery_steps"] = recovery_steps(
+                            traj.error, change[0], skip=steps // 4
+                        )
                 log(f"{name:14s} {cond:9s} seed {seed}: " + ", ".join(
                     f"{c['controller']} {c['steady_rmse']:.3g}" for c in cells[-8:]))  # fmt: skip
         # programs are shared within a plant (compile once); a new plant's are new, so
