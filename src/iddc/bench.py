@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from ._errors import ParameterError
+from .tuning import PEERS
 
 __all__ = ["BENCH_CONTROLLERS", "control_quality", "format_table"]
 
@@ -32,8 +33,6 @@ BENCH_CONTROLLERS: dict[str, tuple[str, dict[str, Any]]] = {
 }
 
 _PLANT_OPTIONS: dict[str, dict[str, Any]] = {"scalable_ring": {"n_agents": 20}}
-#: the kinds ``tune=True`` tunes (the peers; IDDOTTC's presets are chosen by protocol)
-_TUNED = ("one_step", "mfac", "pid")
 
 
 def control_quality(
@@ -87,7 +86,7 @@ def control_quality(
                 if kind == "iddottc":
                     options.setdefault("c", info.c)
                     options["label"] = label
-                if tune and kind in _TUNED:
+                if tune and kind in PEERS:
                     from .tuning import tune as tune_fn
 
                     res = tune_fn(kind, plant, ref, model=model, steps=steps, base=options,

@@ -34,6 +34,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from ._errors import ConfigError
+from .tuning import PEERS
 
 __all__ = [
     "ControllerSpec",
@@ -140,7 +141,7 @@ class TuneSpec(_Strict):
     enabled: bool = True
     trials: Annotated[int, Field(ge=1, le=10_000)] = 24
     kinds: list[Literal["iddottc", "one_step", "mfac", "pid"]] = Field(
-        default_factory=lambda: ["one_step", "mfac", "pid"]
+        default_factory=lambda: list(PEERS)
     )
 
     @model_validator(mode="before")

@@ -36,10 +36,14 @@ import numpy as np
 
 from ._errors import IDDCError, ParameterError
 
-__all__ = ["SPACES", "TUNING_SEED", "TuneResult", "base_options", "tune"]
+__all__ = ["PEERS", "SPACES", "TUNING_SEED", "TuneResult", "base_options", "tune"]
 
 #: The noise seed of every tuning run (evaluation runs use seeds 0, 1, 2, …).
 TUNING_SEED = 7919
+
+#: The peers tuned by default (``iddc run``'s ``tune:``, ``iddc bench --tune``);
+#: IDDOTTC's presets are chosen by protocol instead.
+PEERS = ("one_step", "mfac", "pid")
 
 #: kind -> parameter -> (low, high, "log" | "lin").
 SPACES: dict[str, dict[str, tuple[float, float, str]]] = {

@@ -263,6 +263,22 @@ def bounded_scalar_min(
     return alpha, jnp.minimum(value, grid_best)
 
 
+def _secant_point(a: jax.Array, b: jax.Array, fa: jax.Array, fb: jax.Array) -> jax.Array:
+    """The regula falsi point of the bracket [a, b] (b where fa = fb), kept in it."""
+    den = fb - fa
+    x = jnp.where(den != 0, b - fb * (b - a) / jnp.where(den != 0, den, 1.0), b)
+    return jnp.clip(x, jnp.minimum(a, b), jnp.maximum(a, b))
+
+
+def _illinois_update(
+    a: jax.Array, b: jax.Array, fa: jax.Array, fb: jax.Array, x: jax.Array, fx: jax.Array
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """The Illinois bracket after evaluating ``fx`` = f(x): (a, b, fa, fb) with x as
+    the new b; the old b becomes a where the sign changed, else f(a) is halved."""
+    swap = fx * fb < 0
+    return jnp.where(swap, b, a), x, jnp.where(swap, fb, 0.5 * fa), fx
+
+
 def bounded_root_or_min(
     signed: Callable[[jax.Array], jax.Array],
     shape: tuple[int, ...],
@@ -295,12 +311,8 @@ def bounded_root_or_min(
 
     def body(_: int, carry: tuple) -> tuple:
         a, b, fa, fb = carry
-        den = fb - fa
-        x = jnp.where(den != 0, b - fb * (b - a) / jnp.where(den != 0, den, 1.0), b)
-        x = jnp.clip(x, jnp.minimum(a, b), jnp.maximum(a, b))
-        fx = signed(x)
-        swap = fx * fb < 0
-        return jnp.where(swap, b, a), x, jnp.where(swap, fb, 0.5 * fa), fx
+        x = _secant_point(a, b, fa, fb)
+        return _illinois_update(a, b, fa, fb, x, signed(x))
 
     a, b, fa, fb = jax.lax.fori_loop(0, refine, body, (a, b, fa, fb))
     at_min, v_min = bounded_scalar_min(
@@ -455,14 +467,11 @@ def interpolated_root_or_min(
     def body(_: int, carry: tuple) -> tuple:
         a, b, fa, fb, m0, m1, m2, h0, h1, h2 = carry
         # root: an Illinois step in the bracket [a, b], f(a) f(b) < 0
-        denom = fb - fa
-        x = jnp.where(denom != 0, b - fb * (b - a) / jnp.where(denom != 0, denom, 1.0), b)
-        x = jnp.clip(x, jnp.minimum(a, b), jnp.maximum(a, b))
+        x = _secant_point(a, b, fa, fb)
         # minimum: a step of successive parabolic interpolation on (m0, m1, m2)
         v = vertex(m0, m1, m2, h0, h1, h2)
         fx, fv = jax.vmap(p)(jnp.stack([x, v]))  # both problems kinds in one evaluation
-        swap = fx * fb < 0
-        a2, fa2 = jnp.where(swap, b, a), jnp.where(swap, fb, 0.5 * fa)
+        a2, _, fa2, _ = _illinois_update(a, b, fa, fb, x, fx)
         hv = sgn * fv
         better, right = hv < h1, v > m1
         # keep the best point in the middle, and the bracket of the minimum around it

@@ -212,7 +212,6 @@ class IDDOTTC(Controller):
     compensation: str | None = eqx.field(static=True)
     residual_filter: jax.Array
     memory: jax.Array
-    _noise_var: jax.Array | None
     _prior_var: jax.Array
     adaptation: str | None = eqx.field(static=True)
     forgetting: jax.Array
@@ -328,8 +327,11 @@ class IDDOTTC(Controller):
         self.compensation = compensation
         self.residual_filter = hyper(residual_filter)
         self.memory = hyper(memory)
-        self._noise_var = None if noise_var is None else jnp.asarray(noise_var.astype(self.dtype))
-        self._prior_var = _validation_variance(model, n_agents, int(model.n), self.dtype)
+        # the bias filter's starting noise level: the user's, else the fit's residuals
+        self._prior_var = (
+            _validation_variance(model, n_agents, int(model.n), self.dtype)
+            if noise_var is None else jnp.asarray(noise_var.astype(self.dtype))
+        )  # fmt: skip
         self.adaptation = adaptation
         self.forgetting = hyper(forgetting)
         self.adapt_rate = hyper(adapt_rate)
@@ -498,8 +500,7 @@ class IDDOTTC(Controller):
             y_hat=y0,
             residual=jnp.zeros_like(y0),
             estimator=estimator_init(
-                y0, self._prior_var if self._noise_var is None else self._noise_var,
-                jnp.minimum(PRIOR_SAMPLES / self.memory, 1.0),
+                y0, self._prior_var, jnp.minimum(PRIOR_SAMPLES / self.memory, 1.0),
             ),
             u_star_prev=u_star[0],
             adapt=adapt_init(self.adaptation, self.model),
@@ -544,7 +545,6 @@ class IDDOTTC(Controller):
                 filtered_residual(y, f_prev, state.residual, obs.valid, self.residual_filter),
                 state.residual,
             )
-            y_hat = jnp.where(k >= 1, f_prev + state.residual, y)
         elif self.compensation == "kalman":
             # the bias filter on z(k) = y(k) − f̂(x(k−1)); the filtered output
             # ỹ(k) = f̂(x(k−1)) + d̂(k) replaces y(k) as the law's feedback and in (49)
@@ -555,8 +555,9 @@ class IDDOTTC(Controller):
                 state.estimator, y - f_prev, ok, memory=self.memory
             )
             residual = jnp.where(k >= 1, estimator.d, state.residual)
-            y_hat = jnp.where(k >= 1, f_prev + state.residual, y)
             y_law = jnp.where(k >= 1, f_prev + residual, y)
+        if self.compensation is not None:  # the prediction with the estimate of k − 1
+            y_hat = jnp.where(k >= 1, f_prev + state.residual, y)
         r_used = residual if self.feedback == "measured" else state.residual
         y_fb = y_law if self.feedback == "measured" else y_hat
 
