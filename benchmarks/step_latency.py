@@ -3,6 +3,11 @@
     python benchmarks/step_latency.py                      # N = 1, 10, 100, 1000, 10000
     python benchmarks/step_latency.py --sizes 10 1000 --repeats 100 --json latency.json
     python benchmarks/step_latency.py --dtype float64
+    python benchmarks/step_latency.py --sizes 1000 --controllers iddottc mpc
+
+``--controllers`` adds rows for other controllers on the same model in the same
+process (``mpc``: :class:`iddc.MPC` with its defaults, H = 10), so that they compare
+with the IDDOTTC row measured beside them.
 
 For every N, in a fresh subprocess (so that compile caches and peak memory do not
 leak from one size into the next): build ``scalable_ring`` (n = m = 2, three
@@ -84,16 +89,45 @@ def _git_revision() -> str | None:
     return rev + ("+dirty" if dirty else "")
 
 
-def worker(n_requested: int, args: argparse.Namespace) -> dict[str, Any]:
-    """Everything for one N, in this process; returns the record."""
+def worker(n_requested: int, args: argparse.Namespace) -> list[dict[str, Any]]:
+    """Everything for one N, in this process; returns one record per controller."""
     import gc
-    import resource
 
     import jax
 
     if args.dtype == "float64":
         jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+
+    import iddc
+    from iddc import benchmarks
+
+    n_agents = max(n_requested, 2)
+    dtype = jnp.dtype(args.dtype)
+    t = time.perf_counter()
+    plant = benchmarks.make("scalable_ring", n_agents=n_agents)
+    data = iddc.excite(plant, EXCITATION_STEPS, seed=0)
+    model = iddc.fit(data, hidden=(64, 64), epochs=1, quiet=True, dtype=dtype)
+    setup_s = time.perf_counter() - t
+    records = []
+    for name in args.controllers:
+        rec: dict[str, Any] = {"n_requested": n_requested, "n_agents": n_agents,
+                               "dtype": args.dtype, "controller": name, "setup_s": setup_s}
+        rec["load_average_start"] = os.getloadavg()[0]
+        records.append(_time_controller(name, plant, model, rec, args))
+        gc.collect()
+    return records
+
+
+def _time_controller(
+    name: str, plant: Any, model: Any, rec: dict[str, Any], args: argparse.Namespace
+) -> dict[str, Any]:
+    """Compile and time ``name``'s step on ``model``; fills and returns ``rec``."""
+    import gc
+    import resource
+
     import equinox as eqx
+    import jax
     import jax.numpy as jnp
     import numpy as np
 
@@ -102,21 +136,18 @@ def worker(n_requested: int, args: argparse.Namespace) -> dict[str, Any]:
     from iddc._naive import NaiveIDDOTTC
     from iddc.control import Observation
 
-    n_agents = max(n_requested, 2)
+    n_agents = plant.graph.n_agents
     dtype = jnp.dtype(args.dtype)
-    rec: dict[str, Any] = {"n_requested": n_requested, "n_agents": n_agents, "dtype": args.dtype}
-    rec["load_average_start"] = os.getloadavg()[0]
-
-    t = time.perf_counter()
-    plant = benchmarks.make("scalable_ring", n_agents=n_agents)
-    data = iddc.excite(plant, EXCITATION_STEPS, seed=0)
-    model = iddc.fit(data, hidden=(64, 64), epochs=1, quiet=True, dtype=dtype)
-    rec["setup_s"] = time.perf_counter() - t
-    kw: dict[str, Any] = {}
-    if args.chunk_size != "default":
-        kw["chunk_size"] = None if args.chunk_size.lower() == "none" else int(args.chunk_size)
-    ctrl = iddc.IDDOTTC(model, c=-0.3, record_matrices=False, dtype=dtype, **kw)
-    rec["chunk_size"] = ctrl.chunk_size
+    if name == "mpc":
+        ctrl: Any = iddc.MPC(model)
+        rec["horizon"] = ctrl.horizon
+        rec["iterations"] = ctrl.iterations
+    else:
+        kw: dict[str, Any] = {}
+        if args.chunk_size != "default":
+            kw["chunk_size"] = None if args.chunk_size.lower() == "none" else int(args.chunk_size)
+        ctrl = iddc.IDDOTTC(model, c=-0.3, record_matrices=False, dtype=dtype, **kw)
+        rec["chunk_size"] = ctrl.chunk_size
     rec["degree"] = int(plant.graph.max_degree)
     ref = benchmarks.default_reference("scalable_ring", WARMUP_STEPS + 4, n_agents=n_agents)
     state = ctrl.init(jnp.asarray(ref, dtype), jnp.asarray(plant.y0, dtype))
@@ -172,7 +203,7 @@ def worker(n_requested: int, args: argparse.Namespace) -> dict[str, Any]:
         rec["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
         rec["peak_rss_is_lifetime"] = True
 
-    if n_agents <= args.naive_max:
+    if name == "iddottc" and n_agents <= args.naive_max:
         t = time.perf_counter()
         naive = NaiveIDDOTTC(ctrl)
         rec["naive_setup_s"] = time.perf_counter() - t
@@ -198,14 +229,15 @@ def _table(records: list[dict[str, Any]], dtype: str) -> None:
         return "—" if v is None else format(v, fmt)
 
     header = [
-        "N", "compile s", "median ms", "p90 ms", "min ms", "naive ms", "speed-up",
+        "N", "controller", "compile s", "median ms", "p90 ms", "min ms", "naive ms", "speed-up",
         "peak RSS MB", "XLA temp MB", "max|ΔU|", "load",
     ]  # fmt: skip
     rows = []
     for r in records:
         n = str(r["n_agents"]) + (" (for 1)" if r["n_requested"] != r["n_agents"] else "")
         rows.append([
-            n, f(r.get("compile_s"), ".1f"), f(r.get("median_ms"), ".3f"),
+            n, r.get("controller", "iddottc"), f(r.get("compile_s"), ".1f"),
+            f(r.get("median_ms"), ".3f"),
             f(r.get("p90_ms"), ".3f"), f(r.get("min_ms"), ".3f"),
             f(r.get("naive_median_ms"), ".1f"),
             f(r.get("speedup"), ".0f") + ("×" if r.get("speedup") else ""),
@@ -216,7 +248,7 @@ def _table(records: list[dict[str, Any]], dtype: str) -> None:
         from rich.console import Console
         from rich.table import Table
 
-        table = Table(title=f"IDDOTTC step latency, scalable_ring, 64×64 MLP, {dtype}")
+        table = Table(title=f"Step latency, scalable_ring, 64×64 MLP, {dtype}")
         for h in header:
             table.add_column(h, justify="right")
         for row in rows:
@@ -244,6 +276,10 @@ def main(argv: list[str] | None = None) -> int:
         "--chunk-size", default="default",
         help="the controller's chunk_size: an integer, 'none', or 'default' (its default)",
     )  # fmt: skip
+    p.add_argument(
+        "--controllers", nargs="+", default=["iddottc"], choices=("iddottc", "mpc"),
+        help="controllers timed on the same model, in the same process",
+    )  # fmt: skip
     p.add_argument("--json", type=Path, default=None, help="write the records here")
     p.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -259,7 +295,7 @@ def main(argv: list[str] | None = None) -> int:
             sys.executable, __file__, "--worker", str(n), "--repeats", str(args.repeats),
             "--dtype", args.dtype, "--naive-max", str(args.naive_max),
             "--naive-repeats", str(args.naive_repeats), "--budget", str(args.budget),
-            "--chunk-size", str(args.chunk_size),
+            "--chunk-size", str(args.chunk_size), "--controllers", *args.controllers,
         ]  # fmt: skip
         t = time.perf_counter()
         proc = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
@@ -267,15 +303,17 @@ def main(argv: list[str] | None = None) -> int:
             print(f"N = {n}: worker failed\n{proc.stderr[-3000:]}", file=sys.stderr)
             records.append({"n_requested": n, "n_agents": max(n, 2), "error": proc.stderr[-3000:]})
             continue
-        rec = json.loads(proc.stdout.strip().splitlines()[-1])
-        rec["wall_s"] = time.perf_counter() - t
-        records.append(rec)
-        print(
-            f"N = {rec['n_agents']}: median {rec['median_ms']:.3f} ms, p90 {rec['p90_ms']:.3f} ms"
-            + (f", naive {rec['naive_median_ms']:.1f} ms" if "naive_median_ms" in rec else "")
-            + f" ({rec['wall_s']:.0f} s)",
-            flush=True,
-        )
+        wall = time.perf_counter() - t
+        for rec in json.loads(proc.stdout.strip().splitlines()[-1]):
+            rec["wall_s"] = wall
+            records.append(rec)
+            print(
+                f"N = {rec['n_agents']} {rec['controller']}: median {rec['median_ms']:.3f} ms, "
+                f"p90 {rec['p90_ms']:.3f} ms"
+                + (f", naive {rec['naive_median_ms']:.1f} ms" if "naive_median_ms" in rec else "")
+                + f" ({wall:.0f} s)",
+                flush=True,
+            )
     _table([r for r in records if "error" not in r], args.dtype)
     if args.json is not None:
         import jax

@@ -17,7 +17,7 @@ import pytest
 from iddc import Graph, Plant
 from iddc._errors import ModelError, ParameterError, ShapeError
 from iddc.control._base import Controller, Observation
-from iddc.control.baselines import MFAC, PID, FeedForward, OneStepInverse, Oracle
+from iddc.control.baselines import MFAC, MPC, PID, FeedForward, OneStepInverse, Oracle
 
 # ----------------------------------------------------------------------------- plants
 
@@ -440,6 +440,8 @@ def controllers_for(plant: Plant) -> list[Controller]:
     return [
         FeedForward(plant, iterations=10),
         OneStepInverse(plant, iterations=10, compensation="residual", residual_filter=0.3),
+        MPC(plant, horizon=3, iterations=3),
+        MPC(plant, horizon=2, iterations=2, disturbance=False, coordination="jacobi"),
         MFAC(plant, lam=0.2, rho=1.0),
         PID(plant, kp=2.0, ki=1.0, kd=0.5),
         PID(plant, kp=2.0, ki=1.0, form="velocity"),
@@ -540,13 +542,15 @@ def test_bad_models_and_references() -> None:
     plant = simple_plant()
     with pytest.raises(ModelError, match="has no attribute 'graph'"):
         OneStepInverse(object())
+    with pytest.raises(ModelError, match=r"MPC needs a model .* has no attribute 'graph'"):
+        MPC(object())
     with pytest.raises(ModelError, match="u_lower"):
         MFAC(type("NoBox", (), {"n": 1})())
     with pytest.raises(ModelError, match="lower < upper"):
         PID(n=1, u_bounds=(np.ones((3, 1)), -np.ones((3, 1))))
     with pytest.raises(ParameterError, match="m <= n"):
         MFAC(n=1, u_bounds=(-np.ones((3, 2)), np.ones((3, 2))))
-    for ctrl in (FeedForward(plant), OneStepInverse(plant), MFAC(plant), PID(plant)):
+    for ctrl in (FeedForward(plant), OneStepInverse(plant), MPC(plant), MFAC(plant), PID(plant)):
         with pytest.raises(ShapeError, match=r"reference of shape \(T \+ 2, 3, 1\)"):
             ctrl.init(jnp.zeros((5, 4, 1)), jnp.zeros((3, 1)))
         with pytest.raises(ShapeError, match=r"y0 of shape \(3, 1\)"):

@@ -61,9 +61,11 @@ def test_default_run_leaves_a_complete_run_folder(default_run):
                 "stages.json", "monitor/paper.json"):  # fmt: skip
         assert (folder / rel).is_file(), rel
     metrics = json.loads((folder / "metrics.json").read_text())
-    assert set(metrics) == {"paper", "plus", "feedforward", "one_step", "mfac", "pid", "oracle"}
+    assert set(metrics) == {
+        "paper", "plus", "feedforward", "one_step", "mpc", "mfac", "pid", "oracle"
+    }  # fmt: skip
     # the peers are tuned (on the tuning seed), and say with what
-    for name in ("mfac", "pid", "one_step"):
+    for name in ("mfac", "pid", "one_step", "mpc"):
         tuning = json.loads((folder / "tuning" / f"{name}.json").read_text())
         assert tuning["score"] <= tuning["default"] and tuning["seed"] != 0
         assert metrics[name]["tuned_options"] == tuning["best"]

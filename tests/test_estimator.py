@@ -12,7 +12,7 @@ import pytest
 import iddc
 from iddc import Graph, Plant
 from iddc._errors import ParameterError
-from iddc.control.iddottc._estimator import estimator_init, estimator_update, steady_gain
+from iddc.control._estimator import estimator_init, estimator_update, steady_gain
 
 
 def test_steady_gain_solves_the_scalar_riccati_equation():

@@ -325,7 +325,7 @@ def configs(draw: Any) -> dict[str, Any]:
         cfg["controllers"] = [
             {"kind": k, "label": f"c{i}"}
             for i, k in enumerate(draw(st.lists(st.sampled_from(
-                ["iddottc", "feedforward", "one_step", "mfac", "pid", "oracle"]),
+                ["iddottc", "feedforward", "one_step", "mpc", "mfac", "pid", "oracle"]),
                 min_size=1, max_size=4)))
         ]  # fmt: skip
     if draw(st.booleans()):  # spoil one value

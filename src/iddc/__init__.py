@@ -37,6 +37,7 @@ _EXPORTS: dict[str, str] = {
     "OneStepInverse": "iddc.control.baselines",
     "Oracle": "iddc.control.baselines",
     "MFAC": "iddc.control.baselines",
+    "MPC": "iddc.control.baselines",
     "PID": "iddc.control.baselines",
     "make_controller": "iddc.control._registry",
     # closed loop and results
@@ -64,6 +65,7 @@ _SUBMODULES = ("benchmarks", "reference", "data", "model", "control", "config", 
 __all__ = [
     "IDDOTTC",
     "MFAC",
+    "MPC",
     "PID",
     "BoundsError",
     "ConfigError",
@@ -131,7 +133,7 @@ if TYPE_CHECKING:  # pragma: no cover
     )
     from .control._base import Controller, Observation
     from .control._registry import make_controller
-    from .control.baselines import MFAC, PID, FeedForward, OneStepInverse, Oracle
+    from .control.baselines import MFAC, MPC, PID, FeedForward, OneStepInverse, Oracle
     from .control.iddottc import IDDOTTC, Theorem2Report, theorem2_monitor
     from .data import Dataset, RichnessWarning, excite
     from .graph import Graph

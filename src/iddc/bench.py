@@ -27,6 +27,7 @@ BENCH_CONTROLLERS: dict[str, tuple[str, dict[str, Any]]] = {
     "iddottc-local": ("iddottc", {"feedback": "predicted", "norm": "local"}),
     "feedforward": ("feedforward", {}),
     "one_step": ("one_step", {}),
+    "mpc": ("mpc", {}),
     "mfac": ("mfac", {}),
     "pid": ("pid", {}),
     "oracle": ("oracle", {}),

@@ -20,7 +20,7 @@ Example (every key optional; the defaults are the built-in default run)::
       - {kind: iddottc, label: plus, preset: plus}
       - {kind: feedforward}
       - {kind: mfac}
-    tune: {enabled: true, trials: 24, kinds: [one_step, mfac, pid]}
+    tune: {enabled: true, trials: 24, kinds: [one_step, mpc, mfac, pid]}
 """
 
 from __future__ import annotations
@@ -102,7 +102,7 @@ class ControllerSpec(_Strict):
     """One controller: ``kind`` and its keyword arguments (checked when it is built)."""
 
     model_config = ConfigDict(extra="allow", frozen=True)
-    kind: Literal["iddottc", "feedforward", "one_step", "mfac", "pid", "oracle"]
+    kind: Literal["iddottc", "feedforward", "one_step", "mpc", "mfac", "pid", "oracle"]
     #: also a file name (``trajectories/<label>.npz``): no path separators, no leading dot
     label: Annotated[str, Field(pattern=r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$")] | None = None
 
@@ -121,6 +121,7 @@ def _default_controllers() -> list[ControllerSpec]:
         ControllerSpec(kind="iddottc", label="plus", preset="plus"),
         ControllerSpec(kind="feedforward"),
         ControllerSpec(kind="one_step"),
+        ControllerSpec(kind="mpc"),
         ControllerSpec(kind="mfac"),
         ControllerSpec(kind="pid"),
         ControllerSpec(kind="oracle"),
@@ -140,7 +141,7 @@ class TuneSpec(_Strict):
 
     enabled: bool = True
     trials: Annotated[int, Field(ge=1, le=10_000)] = 24
-    kinds: list[Literal["iddottc", "one_step", "mfac", "pid"]] = Field(
+    kinds: list[Literal["iddottc", "one_step", "mpc", "mfac", "pid"]] = Field(
         default_factory=lambda: list(PEERS)
     )
 

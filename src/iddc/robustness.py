@@ -19,10 +19,11 @@ samples, the plant's default reference, no plant change):
 
 Every condition runs on every suite plant with several seeds; the result is one
 table per condition of steady RMSE (mean over seeds) for ``paper``, ``plus``,
-feed-forward, the one-step inverse with and without residual compensation, MFAC,
-PID and the oracle. The peers are tuned (:func:`iddc.tune` on the tuning seed, never
-an evaluation seed): MFAC and PID once per plant and condition, the residual filter of
-the one-step inverse per fitted model; every cell records the options it ran with.
+feed-forward, the one-step inverse with and without residual compensation, the MPC,
+MFAC, PID and the oracle. The peers are tuned (:func:`iddc.tune` on the tuning seed,
+never an evaluation seed): MFAC and PID once per plant and condition, the residual
+filter of the one-step inverse and the MPC (horizon, r_du, memory: :func:`tune_mpc`)
+per fitted model; every cell records the options it ran with.
 Used by ``benchmarks/robustness.py``.
 """
 
@@ -36,7 +37,15 @@ import numpy as np
 
 from ._errors import ParameterError
 
-__all__ = ["CONDITIONS", "ROBUST_CONTROLLERS", "changed_plant", "recovery_steps", "robustness"]
+__all__ = [
+    "CONDITIONS",
+    "MPC_HORIZONS",
+    "ROBUST_CONTROLLERS",
+    "changed_plant",
+    "recovery_steps",
+    "robustness",
+    "tune_mpc",
+]
 
 CONDITIONS: dict[str, dict[str, Any]] = {
     "noise0": {"noise": 0.0},
@@ -51,10 +60,13 @@ CONDITIONS: dict[str, dict[str, Any]] = {
 _BASE = {"noise": 0.01, "data_steps": 3000, "change": None, "reference": "default"}
 
 #: result label -> the tuned kind whose options it ran with
-_TUNED_AS = {"one_step+res": "one_step", "mfac": "mfac", "pid": "pid"}
+_TUNED_AS = {"one_step+res": "one_step", "mpc": "mpc", "mfac": "mfac", "pid": "pid"}
+
+#: the MPC horizons tried when it is tuned (each is a program of its own)
+MPC_HORIZONS = (1, 3, 10)
 
 ROBUST_CONTROLLERS = (
-    "paper", "plus", "feedforward", "one_step", "one_step+res", "mfac", "pid", "oracle",
+    "paper", "plus", "feedforward", "one_step", "one_step+res", "mpc", "mfac", "pid", "oracle",
 )  # fmt: skip
 
 
@@ -93,6 +105,19 @@ def _scaled_input_effect(y: Any, phi: Any, u: Any, params: Any) -> Any:
     return free + factor * (plant.local(y, phi, u) - free)
 
 
+def tune_mpc(
+    plant: Any, ref: np.ndarray, model: Any, *, steps: int, trials: int
+) -> dict[str, Any]:
+    """The MPC's best options over :data:`MPC_HORIZONS`: at each horizon ``trials``
+    // 2 (at least 1) closed loops of :func:`iddc.tune` (its r_du and memory), the
+    best score over all horizons kept."""
+    from .tuning import tune
+
+    results = [tune("mpc", plant, ref, model=model, steps=steps, base={"horizon": h},
+                    trials=max(1, trials // 2)) for h in MPC_HORIZONS]  # fmt: skip
+    return min(results, key=lambda r: r.score).best
+
+
 def _reference(kind: str, name: str, steps: int, opts: dict[str, Any]) -> np.ndarray:
     from . import benchmarks, reference
 
@@ -107,7 +132,7 @@ def _reference(kind: str, name: str, steps: int, opts: dict[str, Any]) -> np.nda
 
 
 def _controllers(model: Any, plant: Any, c: float, tuned: dict[str, dict]) -> dict[str, Any]:
-    from .control.baselines import MFAC, PID, FeedForward, OneStepInverse, Oracle
+    from .control.baselines import MFAC, MPC, PID, FeedForward, OneStepInverse, Oracle
     from .control.iddottc import IDDOTTC
 
     return {
@@ -116,6 +141,7 @@ def _controllers(model: Any, plant: Any, c: float, tuned: dict[str, dict]) -> di
         "feedforward": FeedForward(model),
         "one_step": OneStepInverse(model),
         "one_step+res": OneStepInverse(model, **tuned["one_step"]),
+        "mpc": MPC(model, **tuned["mpc"]),
         "mfac": MFAC(plant, **tuned["mfac"]),
         "pid": PID(plant, **tuned["pid"]),
         "oracle": Oracle(plant),
@@ -165,6 +191,7 @@ def robustness(
                             seed=seed, quiet=True)  # fmt: skip
                 tuned["one_step"] = tune("one_step", plant, ref, model=model, steps=steps,
                                          trials=tune_trials).best  # fmt: skip
+                tuned["mpc"] = tune_mpc(plant, ref, model, steps=steps, trials=tune_trials)
                 change = None
                 if spec["change"] is not None:
                     change = (steps // 2, changed_plant(plant, spec["change"]))
@@ -180,7 +207,8 @@ def robustness(
                             traj.error, change[0], skip=steps // 4
                         )
                 log(f"{name:14s} {cond:9s} seed {seed}: " + ", ".join(
-                    f"{c['controller']} {c['steady_rmse']:.3g}" for c in cells[-8:]))  # fmt: skip
+                    f"{c['controller']} {c['steady_rmse']:.3g}"
+                    for c in cells[-len(ROBUST_CONTROLLERS):]))  # fmt: skip
         # programs are shared within a plant (compile once); a new plant's are new, so
         # the old ones go (a long run otherwise exhausts the memory maps)
         jax.clear_caches()

@@ -22,6 +22,9 @@ kind            space (the defaults are always trial 0)
 ``iddottc``     beta ∈ [0.1, 3] (log), |c| ∈ [0.05, 0.95] with the sign of
                 the given (or suggested) c
 ``one_step``    residual_filter ∈ [0, 0.95] (with residual compensation on)
+``mpc``         r_du ∈ [1e-4, 1] (log), memory ∈ [10, 300] (log), at the given
+                horizon (a horizon is a program of its own: to choose one, tune
+                at each, e.g. ``base={"horizon": h}``, and keep the best)
 ==============  =============================================================
 """
 
@@ -43,7 +46,7 @@ TUNING_SEED = 7919
 
 #: The peers tuned by default (``iddc run``'s ``tune:``, ``iddc bench --tune``);
 #: IDDOTTC's presets are chosen by protocol instead.
-PEERS = ("one_step", "mfac", "pid")
+PEERS = ("one_step", "mpc", "mfac", "pid")
 
 #: kind -> parameter -> (low, high, "log" | "lin").
 SPACES: dict[str, dict[str, tuple[float, float, str]]] = {
@@ -54,6 +57,7 @@ SPACES: dict[str, dict[str, tuple[float, float, str]]] = {
     "pid": {"kp": (0.02, 2.0, "log"), "ki": (0.01, 1.0, "log"), "kd": (0.0, 0.5, "lin")},
     "iddottc": {"beta": (0.1, 3.0, "log"), "c": (0.05, 0.95, "log")},
     "one_step": {"residual_filter": (0.0, 0.95, "lin")},
+    "mpc": {"r_du": (1e-4, 1.0, "log"), "memory": (10.0, 300.0, "log")},
 }  # fmt: skip
 
 
@@ -116,7 +120,8 @@ def tune(
 
     Parameters
     ----------
-    kind : one of :data:`SPACES` (``"mfac"``, ``"pid"``, ``"iddottc"``, ``"one_step"``).
+    kind : one of :data:`SPACES` (``"mfac"``, ``"pid"``, ``"iddottc"``, ``"one_step"``,
+        ``"mpc"``).
     plant : the plant (its measurement noise is part of the problem).
     reference : (T + 2, N, n) reference; ``steps`` defaults to its horizon T.
     model : the learned model, for the model-based kinds.

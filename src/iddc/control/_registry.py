@@ -14,6 +14,7 @@ CONTROLLERS: dict[str, tuple[str, bool]] = {
     "iddottc": ("the paper's law (IDDOTTC), eqs. (32)-(50)", True),
     "feedforward": ("U = Û*, the model's reference input only", True),
     "one_step": ("one-step inverse of the model at the measured state", True),
+    "mpc": ("offset-free nonlinear MPC on the model, per agent", True),
     "mfac": ("compact-form dynamic-linearisation MFAC (Hou), model-free", False),
     "pid": ("discrete PID per agent and channel, with anti-windup", False),
     "oracle": ("one-step inverse of the true plant (the limit)", False),
@@ -31,7 +32,7 @@ def make_controller(
     :meth:`IDDOTTC.plus`; the other options override the preset's).
     Unknown kinds and unknown or bad options raise :class:`ParameterError`.
     """
-    from .baselines import MFAC, PID, FeedForward, OneStepInverse, Oracle
+    from .baselines import MFAC, MPC, PID, FeedForward, OneStepInverse, Oracle
     from .iddottc import IDDOTTC
 
     options = dict(options or {})
@@ -44,6 +45,7 @@ def make_controller(
         "iddottc": lambda: presets[preset](model, **options, **({"label": label} if label else {})),
         "feedforward": lambda: FeedForward(model, **options),
         "one_step": lambda: OneStepInverse(model, **options),
+        "mpc": lambda: MPC(model, **options),
         "mfac": lambda: MFAC(plant, **options),
         "pid": lambda: PID(plant, **options),
         "oracle": lambda: Oracle(plant, **options),

@@ -52,10 +52,17 @@ from .._adaptation import (
     check_adaptation,
 )
 from .._base import Controller, Observation, hyper
+from .._estimator import (
+    PRIOR_SAMPLES,
+    EstimatorState,
+    estimator_init,
+    estimator_update,
+    noise_variance,
+    validation_variance,
+)
 from .._solvers import chebyshev_nodes
 from ._compensation import compensated_reference_input, filtered_residual
 from ._contraction import contraction_target, matrix_norm
-from ._estimator import PRIOR_SAMPLES, EstimatorState, estimator_init, estimator_update
 from ._gain import gain, initial_gain, midpoint, predicted_input
 from ._law import control_input, freeze_gain
 from ._mean_value import (
@@ -150,7 +157,7 @@ class IDDOTTC(Controller):
         used (y(k) is not yet known); in measured timing that of k. ``"residual"``:
         the last measured error, low-pass filtered by ``residual_filter``.
         ``"kalman"``: a bias Kalman filter whose gain follows the noise and drift
-        it measures (:mod:`._estimator`); the filtered output ỹ(k) then stands in
+        it measures (:mod:`iddc.control._estimator`); the filtered output ỹ(k) then stands in
         for the measurement as the law's feedback and in (49) (E(k) and the
         regressors stay measured).
     residual_filter : float in [0, 1)
@@ -304,7 +311,7 @@ class IDDOTTC(Controller):
             )
         if _real(memory) is None or not memory > 1:
             raise ParameterError(f"memory must be a number > 1 (steps); got {memory!r}")
-        noise_var = _noise_variance(noise_std, n_agents, int(model.n))
+        noise_var = noise_variance(noise_std, n_agents, int(model.n))
         if _real(residual_filter) is None or not (0.0 <= residual_filter < 1.0):
             raise ParameterError(f"residual_filter must lie in [0, 1); got {residual_filter!r}")
         check_adaptation(adaptation, model, forgetting, adapt_rate)
@@ -329,7 +336,7 @@ class IDDOTTC(Controller):
         self.memory = hyper(memory)
         # the bias filter's starting noise level: the user's, else the fit's residuals
         self._prior_var = (
-            _validation_variance(model, n_agents, int(model.n), self.dtype)
+            validation_variance(model, n_agents, int(model.n), self.dtype)
             if noise_var is None else jnp.asarray(noise_var.astype(self.dtype))
         )  # fmt: skip
         self.adaptation = adaptation
@@ -377,7 +384,7 @@ class IDDOTTC(Controller):
     def plus(cls, model: AgentMap, **overrides: Any) -> IDDOTTC:
         """The recommended law: the paper's, with measured feedback and the
         noise-aware, offset-free bias filter (``compensation="kalman"``, memory 50
-        steps, :mod:`._estimator`): the model error's bias is removed, the sample's
+        steps, :mod:`iddc.control._estimator`): the model error's bias is removed, the sample's
         noise is kept out of the input as far as the data say it is noise.
 
         Chosen by ``benchmarks/choose_plus.py`` (every suite plant × noise 0, 1,
@@ -710,41 +717,6 @@ def _real(v: Any) -> float | None:
     ):
         return None
     return float(v)
-
-
-def _validation_variance(model: Any, n_agents: int, n: int, dtype: Any) -> jax.Array:
-    """The model's one-step error variance per agent and output on its fit's held-out
-    data; NaN where there is none (e.g. a plant as the model, or an untrained one):
-    always an array, so that fitted and unfitted models share one program."""
-    var = np.full((n_agents, n), np.nan)
-    try:
-        rmse = np.asarray(model.validation["one_step_rmse"], dtype=float)
-    except (AttributeError, KeyError, TypeError, ValueError):
-        rmse = None
-    if rmse is not None and rmse.shape in ((n_agents, n), (n_agents,)):
-        var = np.broadcast_to((rmse**2).reshape(n_agents, -1), (n_agents, n)).copy()
-    return jnp.asarray(var.astype(dtype))
-
-
-def _noise_variance(noise_std: Any, n_agents: int, n: int) -> np.ndarray | None:
-    """``noise_std`` (None, a number, one per agent or one per agent and output) as
-    the variance per agent and output (N, n); a bad value raises ParameterError."""
-    if noise_std is None:
-        return None
-    try:
-        arr = np.asarray(noise_std, dtype=float)
-    except (TypeError, ValueError):
-        arr = None
-    if arr is None or arr.shape not in ((), (n_agents,), (n_agents, n)) or not (
-        np.all(np.isfinite(arr)) and np.all(arr >= 0)
-    ):
-        raise ParameterError(
-            f"noise_std must be None or finite numbers >= 0: one, one per agent "
-            f"({n_agents},) or one per agent and output ({n_agents}, {n}); got {noise_std!r}"
-        )
-    if arr.ndim == 1:
-        arr = arr[:, None]
-    return np.broadcast_to(arr**2, (n_agents, n)).copy()
 
 
 def _real_array(v: Any, shape: tuple[int, ...]) -> np.ndarray | None:

@@ -1,9 +1,10 @@
 """Noise-aware, offset-free estimation of the model error (beyond the paper).
 
-The paper's law leaves a steady bias wherever the model is wrong, and the residual
-compensation of :mod:`._compensation` removes it with a fixed low-pass filter: too
-slow without noise, and it feeds each sample's noise into the input with it. This
-module separates the two per agent i and output row j, from the data, with the
+A controller built on a learned model leaves a steady bias wherever the model is
+wrong. A fixed low-pass filter of the one-step residual removes it, but is too slow
+without noise and feeds each sample's noise into the input with it. This module
+(shared by IDDOTTC's ``compensation="kalman"`` and the MPC's disturbance model)
+separates the two per agent i and output row j, from the data, with the
 disturbance model of offset-free MPC (Muske & Badgwell 2002; Pannocchia & Rawlings
 2003): the one-step model error is a slowly varying bias seen through white noise,
 
@@ -54,12 +55,22 @@ down on its own.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-__all__ = ["EstimatorState", "estimator_init", "estimator_update", "steady_gain"]
+from .._errors import ParameterError
+
+__all__ = [
+    "EstimatorState",
+    "estimator_init",
+    "estimator_update",
+    "noise_variance",
+    "steady_gain",
+    "validation_variance",
+]
 
 
 #: The weight, in samples, of a known noise variance in the initial statistics.
@@ -144,3 +155,38 @@ def estimator_update(
         weight=weight,
         gain=jnp.where(valid, gain, est.gain),
     )
+
+
+def validation_variance(model: Any, n_agents: int, n: int, dtype: Any) -> jax.Array:
+    """The model's one-step error variance per agent and output on its fit's held-out
+    data; NaN where there is none (e.g. a plant as the model, or an untrained one):
+    always an array, so that fitted and unfitted models share one program."""
+    var = np.full((n_agents, n), np.nan)
+    try:
+        rmse = np.asarray(model.validation["one_step_rmse"], dtype=float)
+    except (AttributeError, KeyError, TypeError, ValueError):
+        rmse = None
+    if rmse is not None and rmse.shape in ((n_agents, n), (n_agents,)):
+        var = np.broadcast_to((rmse**2).reshape(n_agents, -1), (n_agents, n)).copy()
+    return jnp.asarray(var.astype(dtype))
+
+
+def noise_variance(noise_std: Any, n_agents: int, n: int) -> np.ndarray | None:
+    """``noise_std`` (None, a number, one per agent or one per agent and output) as
+    the variance per agent and output (N, n); a bad value raises ParameterError."""
+    if noise_std is None:
+        return None
+    try:
+        arr = np.asarray(noise_std, dtype=float)
+    except (TypeError, ValueError):
+        arr = None
+    if arr is None or arr.shape not in ((), (n_agents,), (n_agents, n)) or not (
+        np.all(np.isfinite(arr)) and np.all(arr >= 0)
+    ):
+        raise ParameterError(
+            f"noise_std must be None or finite numbers >= 0: one, one per agent "
+            f"({n_agents},) or one per agent and output ({n_agents}, {n}); got {noise_std!r}"
+        )
+    if arr.ndim == 1:
+        arr = arr[:, None]
+    return np.broadcast_to(arr**2, (n_agents, n)).copy()

@@ -1,0 +1,393 @@
+r"""Offset-free nonlinear MPC on the learned model, decentralised (beyond the paper).
+
+The peer a control engineer would pick with a learned model of each agent: every
+agent plans its own inputs over a horizon of H steps on its own model, under the
+input box, penalising input moves, and applies the first (receding horizon). With
+the disturbance model on, a bias estimate d̂ (the same noise-aware filter as
+IDDOTTC's ``compensation="kalman"``, :mod:`iddc.control._estimator`) is added to
+every prediction and the filtered output ỹ is the plan's initial state, so that a
+model bias leaves no steady offset (Muske & Badgwell 2002; Pannocchia & Rawlings
+2003).
+
+Decentralised information: agent i uses its own measured (or filtered) output, its
+neighbours' measured outputs at step k, and for the later stages of the horizon its
+neighbours' *references* y*_{N_i}(k+j), as a neighbour that tracks well will be
+there. With ``coordination="jacobi"`` the agents then exchange their predicted
+trajectories ``sweeps`` times within the step (each sweep re-plans against the
+neighbours' plans of the previous one), so the plan accounts for the coupling; in
+a deployment each exchange is one broadcast of an H-step prediction.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ... import _local
+from ..._errors import ParameterError
+from .._base import Controller, Observation, hyper
+from .._estimator import (
+    PRIOR_SAMPLES,
+    EstimatorState,
+    estimator_init,
+    estimator_update,
+    noise_variance,
+    validation_variance,
+)
+from .._horizon import HorizonProblem, solve_horizon
+from .._solvers import invert_local, with_dtype
+from ..iddottc._reference_input import reference_input_of
+from ._checks import (
+    check_choice,
+    check_iterations,
+    check_model,
+    check_real,
+    check_reference,
+    input_box,
+    saturation_flags,
+)
+
+__all__ = ["MPC", "MPCState"]
+
+#: Levenberg–Marquardt iterations of the one-step inversion that seeds the plan.
+_INVERSE_ITERATIONS = 20
+
+
+class MPCState(NamedTuple):
+    """State of :class:`MPC` (H = horizon).
+
+    ``reference`` (T + 2, N, n); ``reference_input`` (T + 1, N, m): Û* (32), the
+    seed of the plan's later stages; ``plan`` (H, N, m): the last plan u(k … k+H−1);
+    ``predicted`` (H, N, n): its predictions ŷ(k+1 … k+H); ``u`` (N, m): u(k−1)
+    (before step 0: Û*(0), the nominal input); ``prediction`` (N, n):
+    f̂(y(k−1), φ(k−1), u(k−1)), the model's forecast of y(k) from the last
+    measurement (without the bias); ``y_filtered`` (N, n): the plan's initial state
+    ỹ(k); ``estimator``: the bias filter; ``cost`` (N,): J of the last plan;
+    ``started`` (): False before step 0.
+    """
+
+    reference: jax.Array
+    reference_input: jax.Array
+    plan: jax.Array
+    predicted: jax.Array
+    u: jax.Array
+    prediction: jax.Array
+    y_filtered: jax.Array
+    estimator: EstimatorState
+    cost: jax.Array
+    started: jax.Array
+
+
+class MPC(Controller):
+    r"""Decentralised, offset-free nonlinear MPC on a learned model.
+
+    At step k every agent i solves, over its inputs :math:`u_i(k), \dots, u_i(k+H-1)
+    \in D_u`,
+
+    .. math::
+
+        \min \sum_{j=1}^{H} w_j \|\hat y_i(k+j) - y_i^*(k+j)\|_Q^2
+        + \sum_{j=0}^{H-1} \|\Delta u_i(k+j)\|_R^2 + \|u_i(k+j)\|_S^2,
+        \qquad
+        \hat y_i(k+j+1) = \hat f_i(\hat y_i(k+j), \varphi_i(k+j), u_i(k+j)) + \hat d_i(k),
+
+    from :math:`\hat y_i(k) = \tilde y_i(k)`, with :math:`w_j = 1` but
+    :math:`w_H` = ``terminal``, :math:`\Delta u(k) = u(k) - u(k-1)`, and applies the
+    first input. :math:`\varphi_i(k)` is measured; :math:`\varphi_i(k+j)`, j ≥ 1, are
+    the neighbours' references (``coordination="none"``) or their predicted
+    trajectories exchanged ``sweeps`` times (``"jacobi"``). The plan starts from the
+    better of the previous plan shifted by one step and the one-step inverse
+    followed by Û*; :func:`~iddc.control._horizon.solve_horizon` then runs
+    ``iterations`` projected Gauss–Newton iterations for all agents at once. With
+    H = 1 and no input penalties the plan is the one-step inverse's input (the
+    one-step inverse is the special case).
+
+    With ``disturbance=True`` the one-step model error
+    :math:`z_i(k) = y_i(k) - \hat f_i(x_i(k-1))`, with the measured regressor
+    :math:`x_i(k-1) = [y_i(k-1); \varphi_i(k-1); u_i(k-1)]`, feeds the noise-aware bias filter
+    (a bank of fixed-gain filters; the gain with the least innovation variance over
+    ``memory`` steps is used), :math:`\hat d_i(k)` enters every prediction and the
+    filtered output :math:`\tilde y_i(k) = \hat f_i(x_i(k-1)) + \hat d_i(k)` is the
+    initial state: a constant model bias leaves no steady offset. Without it,
+    :math:`\hat d \equiv 0` and :math:`\tilde y = y`.
+
+    Parameters
+    ----------
+    model : model-like
+        ``graph``, ``n``, ``m``, a row-separable ``local(y, phi, u)`` and the box
+        ``u_lower``, ``u_upper`` ((N, m) arrays).
+    horizon : int, default 10
+        H, the prediction and control horizon (changes the program).
+    q : float or array (n,), default 1.0
+        Output weight Q (diagonal), > 0.
+    r_du : float or array (m,), default 0.01
+        Input-move weight R (diagonal), ≥ 0.
+    r_u : float or array (m,), default 0.0
+        Input weight S (diagonal), ≥ 0. A positive S trades a steady offset for less
+        input.
+    terminal : float, default 1.0
+        Weight w_H of the last stage relative to Q, > 0.
+    iterations : int, default 5
+        Projected Gauss–Newton iterations per solve.
+    disturbance : bool, default True
+        Estimate the model's bias and remove it (offset-free).
+    memory : float > 1, default 50
+        Window, in steps, of the bias filter's innovation statistics.
+    noise_std : float, array (N,) or (N, n), or None
+        The sensor noise, if known: the bias filter's starting noise level (else the
+        model's one-step error on its fit's held-out data).
+    coordination : {"none", "jacobi"}, default "none"
+        Neighbours' future outputs: their references, or exchanged plans.
+    sweeps : int, default 2
+        Plan exchanges per step with ``coordination="jacobi"``.
+
+    Raises
+    ------
+    ParameterError
+        A hyper-parameter outside its range (the message names it).
+    ModelError
+        ``model`` lacks one of the attributes above.
+
+    Examples
+    --------
+    >>> import jax.numpy as jnp
+    >>> from iddc import Graph, Plant
+    >>> from iddc.control._base import Observation
+    >>> from iddc.control.baselines import MPC
+    >>> plant = Plant.from_local(Graph.ring(3), lambda y, phi, u: 0.5 * y + u,
+    ...                          n=1, m=1, u_bounds=(-1, 1))
+    >>> ctrl = MPC(plant, horizon=1, r_du=0.0, disturbance=False)
+    >>> state = ctrl.init(jnp.full((4, 3, 1), 0.2), jnp.zeros((3, 1)))
+    >>> u, state = ctrl.step(state, Observation(jnp.asarray(0), jnp.zeros((3, 1)),
+    ...                                         jnp.ones(3, bool)))
+    >>> [round(float(v), 4) for v in u[:, 0]]
+    [0.2, 0.2, 0.2]
+    """
+
+    compiled_init = True  # Û* in its own program, shared with IDDOTTC
+
+    model: Any
+    horizon: int = eqx.field(static=True)
+    iterations: int = eqx.field(static=True)
+    disturbance: bool = eqx.field(static=True)
+    coordination: str = eqx.field(static=True)
+    sweeps: int = eqx.field(static=True)
+    q: jax.Array
+    r_du: jax.Array
+    r_u: jax.Array
+    terminal: jax.Array
+    memory: jax.Array
+    u_lower: jax.Array
+    u_upper: jax.Array
+    neighbour_index: jax.Array
+    neighbour_mask: jax.Array
+    _prior_var: jax.Array
+
+    def __init__(
+        self,
+        model: Any,
+        *,
+        horizon: int = 10,
+        q: Any = 1.0,
+        r_du: Any = 0.01,
+        r_u: Any = 0.0,
+        terminal: float = 1.0,
+        iterations: int = 5,
+        disturbance: bool = True,
+        memory: float = 50.0,
+        noise_std: Any = None,
+        coordination: str = "none",
+        sweeps: int = 2,
+    ) -> None:
+        n_agents, n, m = check_model(model, "MPC")
+        self.horizon = check_iterations(horizon, "horizon")
+        self.iterations = check_iterations(iterations)
+        if not isinstance(disturbance, bool | np.bool_):
+            raise ParameterError(f"disturbance must be True or False; got {disturbance!r}")
+        self.disturbance = bool(disturbance)
+        self.coordination = check_choice("coordination", coordination, ("none", "jacobi"))
+        self.sweeps = check_iterations(sweeps, "sweeps")
+        self.q = jnp.asarray(_weights("q", q, n, positive=True))
+        self.r_du = jnp.asarray(_weights("r_du", r_du, m, positive=False))
+        self.r_u = jnp.asarray(_weights("r_u", r_u, m, positive=False))
+        self.terminal = hyper(check_real("terminal", terminal, low=0.0))
+        self.memory = hyper(check_real("memory", memory, low=1.0))
+        noise_var = noise_variance(noise_std, n_agents, n)
+        lo, hi = input_box(model, "MPC")
+        self.model = model
+        self.u_lower = jnp.asarray(lo)
+        self.u_upper = jnp.asarray(hi)
+        self.neighbour_index = jnp.asarray(model.graph.neighbour_index)
+        self.neighbour_mask = jnp.asarray(model.graph.neighbour_mask)
+        dtype = getattr(model, "dtype", None) or jnp.float32
+        self._prior_var = (
+            validation_variance(model, n_agents, n, dtype)
+            if noise_var is None else jnp.asarray(noise_var.astype(dtype))
+        )  # fmt: skip
+
+    @property
+    def name(self) -> str:
+        return "mpc"
+
+    @property
+    def n_inputs(self) -> int:
+        return int(self.model.m)
+
+    def init(self, reference: jax.Array, y0: jax.Array) -> MPCState:
+        """Û*(0 … T) for ``reference`` (T + 2, N, n) and the state before step 0."""
+        ref, y0 = check_reference(
+            reference, y0, self.model.graph.n_agents, self.model.n, "MPC"
+        )
+        lo, hi = (jnp.asarray(b, ref.dtype) for b in (self.u_lower, self.u_upper))
+        u_star, _ = reference_input_of(
+            self.model, ref, lo, hi, self.neighbour_index, self.neighbour_mask,
+            _INVERSE_ITERATIONS,
+        )  # fmt: skip
+        return _initial_state(self, ref, y0, u_star)
+
+    def _state0(self, ref: jax.Array, y0: jax.Array, u_star: jax.Array) -> MPCState:
+        n_agents = y0.shape[0]
+        plan = u_star[_rows(jnp.zeros((), jnp.int32), self.horizon, u_star.shape[0])]
+        weight = jnp.minimum(PRIOR_SAMPLES / self.memory, 1.0)
+        return MPCState(
+            reference=ref,
+            reference_input=u_star,
+            plan=plan,
+            predicted=jnp.broadcast_to(y0, (self.horizon, *y0.shape)),
+            u=plan[0],
+            prediction=y0,
+            y_filtered=y0,
+            estimator=estimator_init(y0, self._prior_var.astype(y0.dtype), weight),
+            cost=jnp.zeros((n_agents,), ref.dtype),
+            started=jnp.zeros((), bool),
+        )
+
+    def step(self, state: MPCState, obs: Observation) -> tuple[jax.Array, MPCState]:
+        """``u(k)``: the first input of the plan that minimises the horizon cost."""
+        ref = state.reference
+        dtype = ref.dtype
+        fn = with_dtype(self.model.local, dtype)
+        k = jnp.asarray(obs.k, jnp.int32)
+        y = jnp.asarray(obs.y, dtype)
+        valid = jnp.broadcast_to(jnp.asarray(obs.valid, bool)[:, None], y.shape)
+        gather = lambda Y: _local.gather_neighbours(  # noqa: E731
+            self.neighbour_index, self.neighbour_mask, Y
+        )
+        phi0 = gather(y)
+        if self.disturbance:
+            est = estimator_update(
+                state.estimator, y - state.prediction, valid & state.started,
+                memory=self.memory.astype(dtype),
+            )  # fmt: skip
+            forecast = state.prediction + est.d
+            y0 = jnp.where(state.started, forecast, y)
+            bias = est.d
+        else:
+            est = state.estimator
+            y0 = jnp.where(valid | ~state.started, y, state.prediction)
+            bias = jnp.zeros_like(y)
+        h = self.horizon
+        target = ref[_rows(k + 1, h, ref.shape[0])]  # y*(k+1 … k+H)
+        later = gather_rows(gather, ref[_rows(k + 1, h - 1, ref.shape[0])])
+        lo = jnp.broadcast_to(jnp.asarray(self.u_lower, dtype), state.u.shape)
+        hi = jnp.broadcast_to(jnp.asarray(self.u_upper, dtype), state.u.shape)
+        problem = HorizonProblem(
+            y0=y0, phi=jnp.concatenate([phi0[None], later]), target=target, bias=bias,
+            u_prev=state.u, lo=lo, hi=hi, q=self.q.astype(dtype),
+            r_du=self.r_du.astype(dtype), r_u=self.r_u.astype(dtype),
+            terminal=self.terminal.astype(dtype),
+        )  # fmt: skip
+        # two seeds: the last plan shifted, and the one-step inverse followed by Û*
+        u_star = state.reference_input[_rows(k, h, state.reference_input.shape[0])]
+        shifted = jnp.where(
+            state.started, jnp.concatenate([state.plan[1:], state.plan[-1:]]), u_star
+        )
+        u_inv, _ = invert_local(
+            fn, y0, phi0, target[0] - bias, lo, hi, u_warm=shifted[0],
+            iterations=_INVERSE_ITERATIONS,
+        )  # fmt: skip
+        seeds = jnp.stack([shifted, jnp.concatenate([u_inv[None], u_star[1:]])])
+        plan, cost, predicted = solve_horizon(fn, problem, seeds, iterations=self.iterations)
+        if self.coordination == "jacobi":
+
+            def exchange(_: int, carry: tuple) -> tuple:
+                plan, _cost, predicted = carry
+                p = problem._replace(
+                    phi=jnp.concatenate([phi0[None], gather_rows(gather, predicted[:-1])])
+                )
+                return solve_horizon(fn, p, plan[None], iterations=self.iterations)
+
+            plan, cost, predicted = jax.lax.fori_loop(
+                0, self.sweeps, exchange, (plan, cost, predicted)
+            )
+        u = plan[0]
+        new = MPCState(
+            reference=ref,
+            reference_input=state.reference_input,
+            plan=plan,
+            predicted=predicted,
+            u=u,
+            prediction=fn(y, phi0, u),  # the one-step forecast from the measurement
+            y_filtered=y0,
+            estimator=est,
+            cost=cost,
+            started=jnp.ones((), bool),
+        )
+        return u, new
+
+    def diagnostics(self, state: MPCState) -> dict[str, jax.Array]:
+        """``saturated`` (N,) bool; ``cost`` (N,): the plan's horizon cost J;
+        ``bias_norm`` (N,): ‖d̂_i(k)‖; with the disturbance model, ``kalman_gain``
+        (N, n): the bias filter's gain."""
+        lo = jnp.asarray(self.u_lower, state.u.dtype)
+        hi = jnp.asarray(self.u_upper, state.u.dtype)
+        out = {
+            "saturated": saturation_flags(state.u, lo, hi),
+            "cost": state.cost,
+            "bias_norm": jnp.linalg.norm(state.estimator.d, axis=-1),
+        }
+        if self.disturbance:
+            out["kalman_gain"] = state.estimator.gain
+        return out
+
+
+def _rows(start: jax.Array, count: int, size: int) -> jax.Array:
+    """Indices start … start + count − 1, clamped to [0, size − 1]."""
+    return jnp.clip(start + jnp.arange(count, dtype=jnp.int32), 0, size - 1)
+
+
+def gather_rows(gather: Any, rows: jax.Array) -> jax.Array:
+    """φ for each of ``rows`` (S, N, n): (S, N, d_max, n)."""
+    return jax.vmap(gather)(rows)
+
+
+def _weights(name: str, value: Any, size: int, *, positive: bool) -> np.ndarray:
+    """A diagonal weight (a number or one per component) as a float array (size,)."""
+    bound = "> 0" if positive else ">= 0"
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        arr = None
+    ok = (
+        arr is not None
+        and not isinstance(value, bool | str)
+        and arr.shape in ((), (size,))
+        and bool(np.all(np.isfinite(arr)))
+        and bool(np.all(arr > 0) if positive else np.all(arr >= 0))
+    )
+    if not ok:
+        raise ParameterError(
+            f"{name} must be a finite number {bound} or {size} such numbers (one per "
+            f"component); got {value!r}"
+        )
+    return np.broadcast_to(arr, (size,)).astype(float).copy()
+
+
+@eqx.filter_jit
+def _initial_state(ctrl: MPC, ref: jax.Array, y0: jax.Array, u_star: jax.Array) -> MPCState:
+    """The state at k = 0 around a computed Û*, compiled once per controller structure."""
+    return ctrl._state0(ref, y0, u_star)
