@@ -12,7 +12,7 @@ from test_compile_once import new_programs
 import iddc
 from iddc import Graph, ParameterError, Plant
 from iddc.control import Observation, make_controller
-from iddc.control._horizon import HorizonProblem, solve_horizon
+from iddc.control._horizon import HorizonProblem, rollout, solve_horizon, solve_rti
 from iddc.control.baselines import MPC, OneStepInverse
 
 A = np.array([[0.6, 0.2], [-0.1, 0.5]])
@@ -81,17 +81,32 @@ def test_horizon_solution_is_the_least_squares_optimum(box: float) -> None:
         np.asarray(p.q) * e[:-1] ** 2, axis=(0, 2)))  # fmt: skip
 
 
+@pytest.mark.parametrize("box", [100.0, 0.3], ids=["unconstrained", "bounds active"])
+def test_real_time_iteration_on_a_linear_model_is_exact_from_any_trajectory(box: float) -> None:
+    """Linearised about an arbitrary (inconsistent) trajectory, a linear model is its
+    own linearisation: the QP's solution is the optimum, its predictions the rollout's."""
+    rng = np.random.default_rng(2)
+    p = _problem(rng, box)
+    ybar = jnp.asarray(rng.normal(size=(6, 3, 2)))
+    ubar = jnp.asarray(rng.normal(size=(6, 3, 2)))
+    U, _, Y = solve_rti(_linear, p, ybar, ubar, iterations=10)
+    for i in range(3):
+        np.testing.assert_allclose(np.asarray(U[:, i]), _least_squares(p, i, box), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(Y), np.asarray(rollout(_linear, p, U)), atol=1e-10)
+
+
 def _ring_plant(fn, *, bounds: float = 5.0, n: int = 2, m: int = 2, agents: int = 3, **kw):
     return Plant.from_local(Graph.ring(agents), fn, n=n, m=m, u_bounds=(-bounds, bounds), **kw)
 
 
-def test_controller_plan_is_the_closed_form_optimum_of_its_stated_problem() -> None:
+@pytest.mark.parametrize("solver", ["gauss-newton", "rti"])
+def test_controller_plan_is_the_closed_form_optimum_of_its_stated_problem(solver: str) -> None:
     """Step 0 of the controller: measured φ at stage 0, the neighbours' references
     later, u(−1) = Û*(0) (the state's ``u``); its plan is the problem's optimum."""
     plant = _ring_plant(_linear)
     H = 4
     ctrl = MPC(plant, horizon=H, q=[1.0, 0.5], r_du=0.2, r_u=0.05, terminal=3.0,
-               disturbance=False, iterations=8)  # fmt: skip
+               disturbance=False, iterations=8, solver=solver)  # fmt: skip
     rng = np.random.default_rng(1)
     ref = jnp.asarray(0.3 * rng.normal(size=(8, 3, 2)))
     y0 = jnp.asarray(0.5 * rng.normal(size=(3, 2)))
@@ -120,13 +135,14 @@ def test_inputs_never_leave_the_box_for_an_unreachable_reference() -> None:
     assert np.all(np.asarray(traj.diagnostics["saturated"])[5:])  # pushed onto the bound
 
 
-def test_a_constant_model_bias_leaves_no_steady_offset() -> None:
+@pytest.mark.parametrize("solver", ["gauss-newton", "rti"])
+def test_a_constant_model_bias_leaves_no_steady_offset(solver: str) -> None:
     plant = _ring_plant(lambda y, phi, u: 0.5 * y + u, n=1, m=1, bounds=1.0)
     model = _ring_plant(lambda y, phi, u: 0.5 * y + u + 0.1, n=1, m=1, bounds=1.0,
                         check=False)  # fmt: skip
     ref = np.full((62, 3, 1), 0.3)
-    on = iddc.simulate(plant, MPC(model, horizon=5), ref, 60)
-    off = iddc.simulate(plant, MPC(model, horizon=5, disturbance=False), ref, 60)
+    on = iddc.simulate(plant, MPC(model, horizon=5, solver=solver), ref, 60)
+    off = iddc.simulate(plant, MPC(model, horizon=5, disturbance=False, solver=solver), ref, 60)
     assert np.max(np.abs(np.asarray(on.error)[-10:])) < 1e-6
     assert np.min(np.abs(np.asarray(off.error)[-10:])) > 0.05  # the model's bias, uncorrected
     bias = np.asarray(on.diagnostics["bias_norm"])[-1]
@@ -198,6 +214,7 @@ def test_registered_for_configs_and_the_cli() -> None:
         ({"disturbance": "yes"}, r"disturbance must be True or False; got 'yes'"),
         ({"coordination": "gauss"}, r"coordination must be one of \['none', 'jacobi'\]"),
         ({"sweeps": 0}, r"sweeps must be an integer >= 1"),
+        ({"solver": "sqp"}, r"solver must be one of \['gauss-newton', 'rti'\]; got 'sqp'"),
         ({"noise_std": -1.0}, r"noise_std must be None or finite numbers >= 0"),
     ],
 )

@@ -43,7 +43,15 @@ import numpy as np
 
 from .._local import LocalFn
 
-__all__ = ["HorizonProblem", "horizon_cost", "linearise", "rollout", "solve_horizon"]
+__all__ = [
+    "HorizonProblem",
+    "horizon_cost",
+    "linearise",
+    "linearise_along",
+    "rollout",
+    "solve_horizon",
+    "solve_rti",
+]
 
 class HorizonProblem(NamedTuple):
     """One step's finite-horizon problem for all N agents (H = horizon).
@@ -159,6 +167,39 @@ def _normal_equations(
     return g, M + reg
 
 
+def _projected_direction(
+    g: jax.Array, M: jax.Array, x: jax.Array, lo: jax.Array, hi: jax.Array, mu: jax.Array
+) -> jax.Array:
+    """The projected Newton direction (N, H m) at the flat plan ``x``.
+
+    Bertsekas' ε-active set — the variables on a bound (within ε) with the gradient
+    pushing outwards — takes a diagonal step (the projection then holds it there);
+    the free variables take the Levenberg–Marquardt damped step of the reduced
+    system (damping ``mu`` (N,) times the mean of M's diagonal).
+    """
+    eps = jnp.minimum(
+        1e-3 * (hi - lo), jnp.linalg.norm(x - jnp.clip(x - g, lo, hi), axis=1, keepdims=True)
+    )
+    active = ((x <= lo + eps) & (g > 0)) | ((x >= hi - eps) & (g < 0))
+    free = ~active
+    diag = jnp.diagonal(M, axis1=1, axis2=2)
+    scale = jnp.mean(diag, axis=1)[:, None] + jnp.finfo(x.dtype).tiny  # (N, 1)
+    eye = jnp.eye(x.shape[1], dtype=x.dtype)
+    M_red = jnp.where(free[:, :, None] & free[:, None, :], M, 0.0)
+    M_red = M_red + (jnp.where(active, diag + scale, 0.0) + mu[:, None] * scale)[:, :, None] * eye
+    d = -jnp.linalg.solve(M_red, g[..., None])[..., 0]
+    return jnp.where(jnp.isfinite(d), d, 0.0)
+
+
+def _accept(better: jax.Array, new: jax.Array, old: jax.Array) -> jax.Array:
+    """``new`` where ``better`` (N,) on the agent axis 1, else ``old``."""
+    return jnp.where(better.reshape((1, -1) + (1,) * (new.ndim - 2)), new, old)
+
+
+def _damping(better: jax.Array, mu: jax.Array) -> jax.Array:
+    return jnp.clip(jnp.where(better, mu * 0.1, mu * 10.0), 1e-9, 1e9)
+
+
 def solve_horizon(
     fn: LocalFn, p: HorizonProblem, seeds: jax.Array, *, iterations: int
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -176,10 +217,9 @@ def solve_horizon(
     (H, N, n).
     """
     h = seeds.shape[1]
-    lo = jnp.broadcast_to(p.lo, seeds.shape[1:])
-    hi = jnp.broadcast_to(p.hi, seeds.shape[1:])
-    lo_f, hi_f = _flat(lo), _flat(hi)
-    seeds = jnp.clip(seeds, lo, hi)
+    lo_f = _flat(jnp.broadcast_to(p.lo, seeds.shape[1:]))
+    hi_f = _flat(jnp.broadcast_to(p.hi, seeds.shape[1:]))
+    seeds = jnp.clip(seeds, p.lo, p.hi)
     Ys, Ss = jax.vmap(lambda U: linearise(fn, p, U))(seeds)
     cs = jax.vmap(lambda U, Y: horizon_cost(p, U, Y))(seeds, Ys)
     cs = jnp.where(jnp.isfinite(cs), cs, jnp.inf)
@@ -191,40 +231,95 @@ def solve_horizon(
 
     U0, Y0, S0 = pick(seeds), pick(Ys), pick(Ss)
     c0 = jnp.take_along_axis(cs, first[None], axis=0)[0]
-    dim = seeds.shape[1] * seeds.shape[3]
-    eye = jnp.eye(dim, dtype=seeds.dtype)
-    tiny = jnp.finfo(seeds.dtype).tiny
 
     def body(_: int, carry: tuple) -> tuple:
         U, Y, S, c, mu = carry
         g, M = _normal_equations(p, U, Y, S)
         x = _flat(U)
-        # Bertsekas' ε-active set: on a bound (within ε) with the gradient outwards
-        eps = jnp.minimum(
-            1e-3 * (hi_f - lo_f),
-            jnp.linalg.norm(x - jnp.clip(x - g, lo_f, hi_f), axis=1, keepdims=True),
-        )
-        active = ((x <= lo_f + eps) & (g > 0)) | ((x >= hi_f - eps) & (g < 0))
-        free = ~active
-        diag = jnp.diagonal(M, axis1=1, axis2=2)
-        scale = jnp.mean(diag, axis=1)[:, None] + tiny  # (N, 1)
-        M_red = jnp.where(free[:, :, None] & free[:, None, :], M, 0.0)
-        M_red = M_red + (jnp.where(active, diag + scale, 0.0) + mu[:, None] * scale)[
-            :, :, None
-        ] * eye
-        d = -jnp.linalg.solve(M_red, g[..., None])[..., 0]
-        d = jnp.where(jnp.isfinite(d), d, 0.0)
-        U_t = _unflat(jnp.clip(x + d, lo_f, hi_f), h)
+        U_t = _unflat(jnp.clip(x + _projected_direction(g, M, x, lo_f, hi_f, mu), lo_f, hi_f), h)
         Y_t, S_t = linearise(fn, p, U_t)
         c_t = horizon_cost(p, U_t, Y_t)
         better = jnp.isfinite(c_t) & (c_t < c)
-        keep = lambda new, old: jnp.where(  # noqa: E731
-            better.reshape((1, -1) + (1,) * (new.ndim - 2)), new, old
-        )
-        S = jnp.where(better[None, :, None, None], S_t, S)
-        mu = jnp.clip(jnp.where(better, mu * 0.1, mu * 10.0), 1e-9, 1e9)
-        return keep(U_t, U), keep(Y_t, Y), S, jnp.where(better, c_t, c), mu
+        return (_accept(better, U_t, U), _accept(better, Y_t, Y), _accept(better, S_t, S),
+                jnp.where(better, c_t, c), _damping(better, mu))  # fmt: skip
 
     mu0 = jnp.full(c0.shape, 1e-6, seeds.dtype)
     U, Y, _, c, _ = jax.lax.fori_loop(0, iterations, body, (U0, Y0, S0, c0, mu0))
+    return U, c, Y
+
+
+def linearise_along(
+    fn: LocalFn, p: HorizonProblem, Ybar: jax.Array, Ubar: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """The affine prediction ``ŷ(1 … H) ≈ c + S U`` about a given trajectory.
+
+    The model is linearised at every stage's point (ȳ(j), φ(j), ū(j)) at once —
+    ``Ybar`` (H, N, n) with ȳ(0) = ``p.y0``, ``Ubar`` (H, N, m); one batched
+    evaluation of the H N points and n vector-Jacobian products, not H in sequence —
+    and the stages are chained through the linear model
+
+        ŷ(j+1) = f̂(ȳ(j), φ(j), ū(j)) + d + A_j (ŷ(j) − ȳ(j)) + B_j (u(j) − ū(j)),
+
+    which need not start from a consistent trajectory (multiple shooting). Returns
+    ``c`` (H, N, n) and ``S`` (H, N, n, H m).
+    """
+    n_agents, n = p.y0.shape
+    h, _, m = Ubar.shape
+    f, vjp = jax.vjp(lambda yy, uu: jax.vmap(fn)(yy, p.phi, uu), Ybar, Ubar)
+    eye = jnp.eye(n, dtype=Ubar.dtype)
+    A, B = jax.vmap(lambda e: vjp(jnp.broadcast_to(e, f.shape)), out_axes=(2, 2))(eye)
+    zero = jnp.zeros((), jnp.int32)
+
+    def stage(carry: tuple[jax.Array, jax.Array], inp: tuple) -> tuple:
+        c, S = carry  # ŷ(j) = c + S U
+        j, f_j, A_j, B_j, y_j, u_j = inp
+        c = f_j + p.bias + jnp.einsum("iab,ib->ia", A_j, c - y_j) - jnp.einsum(
+            "iab,ib->ia", B_j, u_j
+        )
+        S = jnp.einsum("iab,ibp->iap", A_j, S)
+        S = jax.lax.dynamic_update_slice(S, B_j, (zero, zero, j * m))
+        return (c, S), (c, S)
+
+    S0 = jnp.zeros((n_agents, n, h * m), Ubar.dtype)
+    steps = jnp.arange(h, dtype=jnp.int32)
+    _, (c, S) = jax.lax.scan(stage, (p.y0, S0), (steps, f, A, B, Ybar, Ubar))
+    return c, S
+
+
+def solve_rti(
+    fn: LocalFn, p: HorizonProblem, Ybar: jax.Array, Ubar: jax.Array, *, iterations: int
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """One real-time iteration (Diehl, Bock & Schlöder 2005): the problem with the
+    model linearised once about (``Ybar``, ``Ubar``) (:func:`linearise_along`), a
+    box-constrained convex QP, solved by ``iterations`` projected Newton iterations
+    from ``Ubar`` (the cost of the QP never rises).
+
+    Returns the plan U (H, N, m), its QP cost (N,) and its affine predictions
+    ŷ(1 … H) (H, N, n): the linearisation trajectory of the next step.
+    """
+    h = Ubar.shape[0]
+    lo_f = _flat(jnp.broadcast_to(p.lo, Ubar.shape))
+    hi_f = _flat(jnp.broadcast_to(p.hi, Ubar.shape))
+    c_aff, S = linearise_along(fn, p, Ybar, Ubar)
+
+    def predict(U: jax.Array) -> jax.Array:
+        return c_aff + jnp.einsum("hinp,ip->hin", S, _flat(U))
+
+    U0 = jnp.clip(Ubar, p.lo, p.hi)
+    Y0 = predict(U0)
+    c0 = horizon_cost(p, U0, Y0)
+
+    def body(_: int, carry: tuple) -> tuple:
+        U, Y, c, mu = carry
+        g, M = _normal_equations(p, U, Y, S)
+        x = _flat(U)
+        U_t = _unflat(jnp.clip(x + _projected_direction(g, M, x, lo_f, hi_f, mu), lo_f, hi_f), h)
+        Y_t = predict(U_t)
+        c_t = horizon_cost(p, U_t, Y_t)
+        better = jnp.isfinite(c_t) & (c_t < c)
+        return (_accept(better, U_t, U), _accept(better, Y_t, Y), jnp.where(better, c_t, c),
+                _damping(better, mu))  # fmt: skip
+
+    mu0 = jnp.full(c0.shape, 1e-6, Ubar.dtype)
+    U, Y, c, _ = jax.lax.fori_loop(0, iterations, body, (U0, Y0, c0, mu0))
     return U, c, Y

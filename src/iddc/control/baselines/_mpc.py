@@ -14,8 +14,9 @@ neighbours' measured outputs at step k, and for the later stages of the horizon 
 neighbours' *references* y*_{N_i}(k+j), as a neighbour that tracks well will be
 there. With ``coordination="jacobi"`` the agents then exchange their predicted
 trajectories ``sweeps`` times within the step (each sweep re-plans against the
-neighbours' plans of the previous one), so the plan accounts for the coupling; in
-a deployment each exchange is one broadcast of an H-step prediction.
+neighbours' plans of the previous one), so the plan accounts for the coupling; on
+hardware each exchange would be one broadcast of an H-step prediction (the
+process-per-agent deployment runs IDDOTTC only, so far).
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ from .._estimator import (
     noise_variance,
     validation_variance,
 )
-from .._horizon import HorizonProblem, solve_horizon
+from .._horizon import HorizonProblem, solve_horizon, solve_rti
 from .._solvers import invert_local, with_dtype
 from ..iddottc._reference_input import reference_input_of
 from ._checks import (
@@ -104,7 +105,8 @@ class MPC(Controller):
     followed by Û*; :func:`~iddc.control._horizon.solve_horizon` then runs
     ``iterations`` projected Gauss–Newton iterations for all agents at once. With
     H = 1 and no input penalties the plan is the one-step inverse's input (the
-    one-step inverse is the special case).
+    one-step inverse is the special case). ``solver="rti"`` trades the exact solve
+    for speed at scale (below).
 
     With ``disturbance=True`` the one-step model error
     :math:`z_i(k) = y_i(k) - \hat f_i(x_i(k-1))`, with the measured regressor
@@ -144,6 +146,16 @@ class MPC(Controller):
         Neighbours' future outputs: their references, or exchanged plans.
     sweeps : int, default 2
         Plan exchanges per step with ``coordination="jacobi"``.
+    solver : {"gauss-newton", "rti"}, default "gauss-newton"
+        ``"gauss-newton"``: ``iterations`` projected Gauss–Newton iterations on the
+        nonlinear problem, from the better of two seeds (above). ``"rti"``: one
+        real-time iteration (Diehl et al. 2005) — the model linearised once, at
+        every stage at once, about the last plan's predictions shifted by a step,
+        and the resulting box-constrained QP solved by ``iterations`` projected
+        Newton iterations; the optimisation converges over the steps rather than
+        within one, at a fraction of the cost for large N (no H-step sequence of
+        model evaluations). Without the one-step seed, H = 1 is not exactly the
+        one-step inverse.
 
     Raises
     ------
@@ -176,6 +188,7 @@ class MPC(Controller):
     disturbance: bool = eqx.field(static=True)
     coordination: str = eqx.field(static=True)
     sweeps: int = eqx.field(static=True)
+    solver: str = eqx.field(static=True)
     q: jax.Array
     r_du: jax.Array
     r_u: jax.Array
@@ -202,6 +215,7 @@ class MPC(Controller):
         noise_std: Any = None,
         coordination: str = "none",
         sweeps: int = 2,
+        solver: str = "gauss-newton",
     ) -> None:
         n_agents, n, m = check_model(model, "MPC")
         self.horizon = check_iterations(horizon, "horizon")
@@ -211,6 +225,7 @@ class MPC(Controller):
         self.disturbance = bool(disturbance)
         self.coordination = check_choice("coordination", coordination, ("none", "jacobi"))
         self.sweeps = check_iterations(sweeps, "sweeps")
+        self.solver = check_choice("solver", solver, ("gauss-newton", "rti"))
         self.q = jnp.asarray(_weights("q", q, n, positive=True))
         self.r_du = jnp.asarray(_weights("r_du", r_du, m, positive=False))
         self.r_u = jnp.asarray(_weights("r_u", r_u, m, positive=False))
@@ -301,17 +316,22 @@ class MPC(Controller):
             r_du=self.r_du.astype(dtype), r_u=self.r_u.astype(dtype),
             terminal=self.terminal.astype(dtype),
         )  # fmt: skip
-        # two seeds: the last plan shifted, and the one-step inverse followed by Û*
         u_star = state.reference_input[_rows(k, h, state.reference_input.shape[0])]
         shifted = jnp.where(
             state.started, jnp.concatenate([state.plan[1:], state.plan[-1:]]), u_star
         )
-        u_inv, _ = invert_local(
-            fn, y0, phi0, target[0] - bias, lo, hi, u_warm=shifted[0],
-            iterations=_INVERSE_ITERATIONS,
-        )  # fmt: skip
-        seeds = jnp.stack([shifted, jnp.concatenate([u_inv[None], u_star[1:]])])
-        plan, cost, predicted = solve_horizon(fn, problem, seeds, iterations=self.iterations)
+        if self.solver == "rti":  # about the last plan's predictions, shifted
+            ybar = jnp.concatenate([y0[None], state.predicted[1:]])
+            plan, cost, predicted = solve_rti(fn, problem, ybar, shifted,
+                                              iterations=self.iterations)  # fmt: skip
+        else:  # two seeds: the last plan shifted, and the one-step inverse then Û*
+            u_inv, _ = invert_local(
+                fn, y0, phi0, target[0] - bias, lo, hi, u_warm=shifted[0],
+                iterations=_INVERSE_ITERATIONS,
+            )  # fmt: skip
+            seeds = jnp.stack([shifted, jnp.concatenate([u_inv[None], u_star[1:]])])
+            plan, cost, predicted = solve_horizon(fn, problem, seeds,
+                                                  iterations=self.iterations)  # fmt: skip
         if self.coordination == "jacobi":
 
             def exchange(_: int, carry: tuple) -> tuple:
@@ -319,6 +339,9 @@ class MPC(Controller):
                 p = problem._replace(
                     phi=jnp.concatenate([phi0[None], gather_rows(gather, predicted[:-1])])
                 )
+                if self.solver == "rti":
+                    ybar = jnp.concatenate([y0[None], predicted[:-1]])
+                    return solve_rti(fn, p, ybar, plan, iterations=self.iterations)
                 return solve_horizon(fn, p, plan[None], iterations=self.iterations)
 
             plan, cost, predicted = jax.lax.fori_loop(
