@@ -159,6 +159,25 @@ def test_horizon_one_without_penalties_is_the_one_step_inverse() -> None:
     assert mpc.metrics()["overall"]["steady_rmse"] < 1e-6  # the exact model: dead-beat
 
 
+def test_horizon_one_with_a_bias_filter_is_the_residual_compensated_inverse() -> None:
+    """A constant model error is a residual the bias filter takes as it is (gain 1), so
+    the plan predicts with the residual low-passed by ``bias_filter``: the one-step
+    inverse with ``compensation="residual"`` and that ``residual_filter``."""
+    def f(y, phi, u):
+        return 0.6 * jnp.tanh(y) + 0.2 * phi[:, 0] + u + 0.1 * u**3
+
+    plant = _ring_plant(f, n=1, m=1, bounds=1.0)
+    model = _ring_plant(lambda y, phi, u: f(y, phi, u) + 0.05, n=1, m=1, bounds=1.0,
+                        check=False)  # fmt: skip
+    ref = iddc.reference.sine(60, 3, 1, amplitude=0.4, period=20.0, phase_step=0.5)
+    mpc = iddc.simulate(plant, MPC(model, horizon=1, r_du=0.0, bias_filter=0.5), ref, 60)
+    one = iddc.simulate(
+        plant, OneStepInverse(model, compensation="residual", residual_filter=0.5), ref, 60
+    )
+    assert np.all(np.asarray(mpc.diagnostics["kalman_gain"]) == 1.0)  # the premise
+    np.testing.assert_allclose(np.asarray(mpc.U), np.asarray(one.U), atol=1e-5)
+
+
 def test_jacobi_exchange_predicts_the_coupled_neighbours() -> None:
     """With the exact model, the plan's two-step prediction ŷ(k+2) is off only through
     the neighbours' φ(k+1): their references (``none``) or their exchanged plans
@@ -211,6 +230,7 @@ def test_registered_for_configs_and_the_cli() -> None:
         ({"r_u": float("nan")}, r"r_u must be a finite number >= 0"),
         ({"terminal": 0}, r"terminal must be a real number in \(0, inf\)"),
         ({"memory": 1.0}, r"memory must be a real number in \(1, inf\)"),
+        ({"bias_filter": 1.0}, r"bias_filter must be a real number in \[0, 1\); got 1.0"),
         ({"disturbance": "yes"}, r"disturbance must be True or False; got 'yes'"),
         ({"coordination": "gauss"}, r"coordination must be one of \['none', 'jacobi'\]"),
         ({"sweeps": 0}, r"sweeps must be an integer >= 1"),

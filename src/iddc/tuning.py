@@ -22,7 +22,8 @@ kind            space (the defaults are always trial 0)
 ``iddottc``     beta ∈ [0.1, 3] (log), |c| ∈ [0.05, 0.95] with the sign of
                 the given (or suggested) c
 ``one_step``    residual_filter ∈ [0, 0.95] (with residual compensation on)
-``mpc``         r_du ∈ [1e-4, 1] (log), memory ∈ [10, 300] (log), at the given
+``mpc``         r_du ∈ [1e-4, 1] (log), memory ∈ [10, 300] (log),
+                bias_filter ∈ [0, 0.95], at the given
                 horizon (a horizon is a program of its own: to choose one, tune
                 at each, e.g. ``base={"horizon": h}``, and keep the best)
 ==============  =============================================================
@@ -57,7 +58,10 @@ SPACES: dict[str, dict[str, tuple[float, float, str]]] = {
     "pid": {"kp": (0.02, 2.0, "log"), "ki": (0.01, 1.0, "log"), "kd": (0.0, 0.5, "lin")},
     "iddottc": {"beta": (0.1, 3.0, "log"), "c": (0.05, 0.95, "log")},
     "one_step": {"residual_filter": (0.0, 0.95, "lin")},
-    "mpc": {"r_du": (1e-4, 1.0, "log"), "memory": (10.0, 300.0, "log")},
+    "mpc": {
+        "r_du": (1e-4, 1.0, "log"), "memory": (10.0, 300.0, "log"),
+        "bias_filter": (0.0, 0.95, "lin"),
+    },
 }  # fmt: skip
 
 

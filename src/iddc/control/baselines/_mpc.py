@@ -67,7 +67,8 @@ class MPCState(NamedTuple):
     (before step 0: Û*(0), the nominal input); ``prediction`` (N, n):
     f̂(y(k−1), φ(k−1), u(k−1)), the model's forecast of y(k) from the last
     measurement (without the bias); ``y_filtered`` (N, n): the plan's initial state
-    ỹ(k); ``estimator``: the bias filter; ``cost`` (N,): J of the last plan;
+    ỹ(k); ``estimator``: the bias filter; ``bias`` (N, n): d̄(k), the bias the plan
+    predicts with (d̂ through the ``bias_filter``); ``cost`` (N,): J of the last plan;
     ``started`` (): False before step 0.
     """
 
@@ -79,6 +80,7 @@ class MPCState(NamedTuple):
     prediction: jax.Array
     y_filtered: jax.Array
     estimator: EstimatorState
+    bias: jax.Array
     cost: jax.Array
     started: jax.Array
 
@@ -110,10 +112,12 @@ class MPC(Controller):
 
     With ``disturbance=True`` the one-step model error
     :math:`z_i(k) = y_i(k) - \hat f_i(x_i(k-1))`, with the measured regressor
-    :math:`x_i(k-1) = [y_i(k-1); \varphi_i(k-1); u_i(k-1)]`, feeds the noise-aware bias filter
+    :math:`x_i(k-1) = [y_i(k-1); \varphi_i(k-1); u_i(k-1)]`, feeds the noise-aware
+    bias filter
     (a bank of fixed-gain filters; the gain with the least innovation variance over
-    ``memory`` steps is used), :math:`\hat d_i(k)` enters every prediction and the
-    filtered output :math:`\tilde y_i(k) = \hat f_i(x_i(k-1)) + \hat d_i(k)` is the
+    ``memory`` steps is used); the estimate :math:`\hat d_i(k)`, through the
+    ``bias_filter``, enters every prediction, and the filtered output
+    :math:`\tilde y_i(k) = \hat f_i(x_i(k-1)) + \hat d_i(k)` is the
     initial state: a constant model bias leaves no steady offset. Without it,
     :math:`\hat d \equiv 0` and :math:`\tilde y = y`.
 
@@ -139,6 +143,13 @@ class MPC(Controller):
         Estimate the model's bias and remove it (offset-free).
     memory : float > 1, default 50
         Window, in steps, of the bias filter's innovation statistics.
+    bias_filter : float in [0, 1), default 0
+        Pole a of a first-order low-pass on the bias estimate the plan predicts with,
+        :math:`\bar d(k) = a \bar d(k-1) + (1 - a) \hat d(k)` (the robustness filter
+        of internal-model control on the plant–model mismatch; the state ỹ keeps
+        d̂). Still offset-free (d̄ = d̂ at steady state). Without noise the bias filter
+        takes each residual as it is, and H = 1 with this pole is the one-step
+        inverse with ``compensation="residual"``, ``residual_filter=a``.
     noise_std : float, array (N,) or (N, n), or None
         The sensor noise, if known: the bias filter's starting noise level (else the
         model's one-step error on its fit's held-out data).
@@ -194,6 +205,7 @@ class MPC(Controller):
     r_u: jax.Array
     terminal: jax.Array
     memory: jax.Array
+    bias_filter: jax.Array
     u_lower: jax.Array
     u_upper: jax.Array
     neighbour_index: jax.Array
@@ -212,6 +224,7 @@ class MPC(Controller):
         iterations: int = 5,
         disturbance: bool = True,
         memory: float = 50.0,
+        bias_filter: float = 0.0,
         noise_std: Any = None,
         coordination: str = "none",
         sweeps: int = 2,
@@ -231,6 +244,9 @@ class MPC(Controller):
         self.r_u = jnp.asarray(_weights("r_u", r_u, m, positive=False))
         self.terminal = hyper(check_real("terminal", terminal, low=0.0))
         self.memory = hyper(check_real("memory", memory, low=1.0))
+        self.bias_filter = hyper(
+            check_real("bias_filter", bias_filter, low=0.0, high=1.0, low_open=False)
+        )
         noise_var = noise_variance(noise_std, n_agents, n)
         lo, hi = input_box(model, "MPC")
         self.model = model
@@ -277,6 +293,7 @@ class MPC(Controller):
             prediction=y0,
             y_filtered=y0,
             estimator=estimator_init(y0, self._prior_var.astype(y0.dtype), weight),
+            bias=jnp.zeros_like(y0),
             cost=jnp.zeros((n_agents,), ref.dtype),
             started=jnp.zeros((), bool),
         )
@@ -300,7 +317,8 @@ class MPC(Controller):
             )  # fmt: skip
             forecast = state.prediction + est.d
             y0 = jnp.where(state.started, forecast, y)
-            bias = est.d
+            a = self.bias_filter.astype(dtype)  # d̄ = a d̄ + (1 − a) d̂, held where invalid
+            bias = jnp.where(valid, a * state.bias + (1.0 - a) * est.d, state.bias)
         else:
             est = state.estimator
             y0 = jnp.where(valid | ~state.started, y, state.prediction)
@@ -357,6 +375,7 @@ class MPC(Controller):
             prediction=fn(y, phi0, u),  # the one-step forecast from the measurement
             y_filtered=y0,
             estimator=est,
+            bias=bias,
             cost=cost,
             started=jnp.ones((), bool),
         )

@@ -1,0 +1,64 @@
+"""The MPC peer against the one-step inverse: the MPC issue's goal check.
+
+    python benchmarks/robustness.py --seeds 2 --conditions noise0,noise1,noise5,change \\
+        --json bench-results/robustness.json
+    python benchmarks/mpc_peer.py bench-results/robustness.json [more.json ...]
+
+Reads one or more JSON results of ``benchmarks/robustness.py`` (several when the
+plants were run in separate processes), merges their cells and prints, per condition,
+the steady RMSE table of every controller (mean over seeds), then the goal check:
+per plant and condition the ratio of the tuned MPC to the one-step inverse without
+and with (tuned) residual compensation, and the horizons the tuning chose. Goal: at
+0 % noise ≤ 1 (no worse); at 1 % and 5 % < 1 (better).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("results", nargs="+", type=Path)
+    args = ap.parse_args(argv)
+    cells = [c for p in args.results for c in json.loads(p.read_text())["cells"]]
+    controllers = list(dict.fromkeys(c["controller"] for c in cells))
+    acc: dict[tuple[str, str, str], list[float]] = {}
+    for c in cells:
+        acc.setdefault((c["condition"], c["plant"], c["controller"]), []).append(c["steady_rmse"])
+    conds = list(dict.fromkeys(c["condition"] for c in cells))
+    plants = list(dict.fromkeys(c["plant"] for c in cells))
+    seeds = len({c["seed"] for c in cells})
+    mean = {k: float(np.mean(v)) for k, v in acc.items()}
+    for cond in conds:
+        print(f"\n## {cond}: steady RMSE, mean over {seeds} seeds")
+        print("| plant | " + " | ".join(controllers) + " |")
+        print("|---" * (len(controllers) + 1) + "|")
+        for plant in plants:
+            row = [mean.get((cond, plant, c), float("nan")) for c in controllers]
+            print(f"| {plant} | " + " | ".join(f"{v:.3g}" for v in row) + " |")
+    print("\n## MPC goal check: tuned MPC / one-step inverse (plain, tuned residual "
+          "compensation); goal ≤ 1 at noise0, < 1 at noise1 and noise5")
+    print("| condition | plant | mpc / one_step | mpc / one_step+res | horizons chosen |")
+    print("|---|---|---|---|---|")
+    for cond in conds:
+        for plant in plants:
+            m = mean.get((cond, plant, "mpc"))
+            if m is None:
+                continue
+            hs = Counter(c["options"].get("horizon") for c in cells
+                         if c["condition"] == cond and c["plant"] == plant
+                         and c["controller"] == "mpc")  # fmt: skip
+            print(f"| {cond} | {plant} | {m / mean[(cond, plant, 'one_step')]:.3g} | "
+                  f"{m / mean[(cond, plant, 'one_step+res')]:.3g} | "
+                  + ", ".join(f"H={h}: {n}" for h, n in sorted(hs.items())) + " |")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
