@@ -42,8 +42,10 @@ def main(argv: list[str] | None = None) -> int:
         for plant in plants:
             row = [mean.get((cond, plant, c), float("nan")) for c in controllers]
             print(f"| {plant} | " + " | ".join(f"{v:.3g}" for v in row) + " |")
-    print("\n## MPC goal check: tuned MPC / one-step inverse (plain, tuned residual "
-          "compensation); goal ≤ 1 at noise0, < 1 at noise1 and noise5")
+    print(
+        "\n## MPC goal check: tuned MPC / one-step inverse (plain, tuned residual "
+        "compensation); goal ≤ 1 at noise0, < 1 at noise1 and noise5"
+    )
     print("| condition | plant | mpc / one_step | mpc / one_step+res | horizons chosen |")
     print("|---|---|---|---|---|")
     for cond in conds:

@@ -6,8 +6,9 @@
     python benchmarks/step_latency.py --sizes 1000 --controllers iddottc mpc
 
 ``--controllers`` adds rows for other controllers on the same model in the same
-process (``mpc``: :class:`iddc.MPC` with its defaults, H = 10), so that they compare
-with the IDDOTTC row measured beside them.
+process (``mpc``: :class:`iddc.MPC` with its defaults, H = 10, five Gauss–Newton
+iterations; ``mpc-rti``: the same with ``solver="rti"``), so that they compare with
+the IDDOTTC row measured beside them.
 
 For every N, in a fresh subprocess (so that compile caches and peak memory do not
 leak from one size into the next): build ``scalable_ring`` (n = m = 2, three
@@ -138,8 +139,8 @@ def _time_controller(
 
     n_agents = plant.graph.n_agents
     dtype = jnp.dtype(args.dtype)
-    if name == "mpc":
-        ctrl: Any = iddc.MPC(model)
+    if name in ("mpc", "mpc-rti"):
+        ctrl: Any = iddc.MPC(model, solver="rti" if name == "mpc-rti" else "gauss-newton")
         rec["horizon"] = ctrl.horizon
         rec["iterations"] = ctrl.iterations
     else:
@@ -277,7 +278,7 @@ def main(argv: list[str] | None = None) -> int:
         help="the controller's chunk_size: an integer, 'none', or 'default' (its default)",
     )  # fmt: skip
     p.add_argument(
-        "--controllers", nargs="+", default=["iddottc"], choices=("iddottc", "mpc"),
+        "--controllers", nargs="+", default=["iddottc"], choices=("iddottc", "mpc", "mpc-rti"),
         help="controllers timed on the same model, in the same process",
     )  # fmt: skip
     p.add_argument("--json", type=Path, default=None, help="write the records here")

@@ -163,6 +163,7 @@ def test_horizon_one_with_a_bias_filter_is_the_residual_compensated_inverse() ->
     """A constant model error is a residual the bias filter takes as it is (gain 1), so
     the plan predicts with the residual low-passed by ``bias_filter``: the one-step
     inverse with ``compensation="residual"`` and that ``residual_filter``."""
+
     def f(y, phi, u):
         return 0.6 * jnp.tanh(y) + 0.2 * phi[:, 0] + u + 0.1 * u**3
 

@@ -50,9 +50,10 @@ def control_quality(
 ) -> dict[str, Any]:
     """Run the benchmark; returns a JSON-ready dict ``{"cells": [...], "summary": {...}}``.
 
-    ``tune``: the peers (one-step inverse, MFAC, PID) are tuned first in every cell
-    (:func:`iddc.tune`, ``tune_trials`` closed loops on the tuning seed, never an
-    evaluation seed), and every cell records the options it ran with."""
+    ``tune``: the peers (one-step inverse, MPC, MFAC, PID: :data:`iddc.tuning.PEERS`)
+    are tuned first in every cell (:func:`iddc.tune`, ``tune_trials`` closed loops on
+    the tuning seed, never an evaluation seed), and every cell records the options it
+    ran with."""
     from . import benchmarks
     from .control._registry import make_controller
     from .control.iddottc import theorem2_monitor

@@ -341,7 +341,7 @@ def bench(
     data_steps: Annotated[int, typer.Option(min=100, help="Excitation samples.")] = 3000,
     epochs: Annotated[int, typer.Option(min=1)] = 200,
     tune: Annotated[
-        bool, typer.Option("--tune", help="Tune the peers (one-step, MFAC, PID) per cell first.")
+        bool, typer.Option("--tune", help="Tune the peers (one-step, MPC, MFAC, PID) first."),
     ] = False,
     out: Annotated[Path | None, typer.Option("--out", help="Write the JSON results here.")] = None,
     quiet: QuietOpt = False,

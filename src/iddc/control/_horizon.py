@@ -53,6 +53,7 @@ __all__ = [
     "solve_rti",
 ]
 
+
 class HorizonProblem(NamedTuple):
     """One step's finite-horizon problem for all N agents (H = horizon).
 
@@ -105,9 +106,7 @@ def horizon_cost(p: HorizonProblem, U: jax.Array, Y: jax.Array) -> jax.Array:
     )
 
 
-def linearise(
-    fn: LocalFn, p: HorizonProblem, U: jax.Array
-) -> tuple[jax.Array, jax.Array]:
+def linearise(fn: LocalFn, p: HorizonProblem, U: jax.Array) -> tuple[jax.Array, jax.Array]:
     """ŷ(1 … H) (H, N, n) and ∂ŷ(j)/∂U (H, N, n, H m) by forward recursion.
 
     Each stage's Jacobians ``A_j`` (N, n, n) and ``B_j`` (N, n, m) come from one
@@ -147,24 +146,27 @@ def _unflat(x: jax.Array, h: int) -> jax.Array:
     return jnp.transpose(x.reshape(n_agents, h, -1), (1, 0, 2))
 
 
-def _normal_equations(
-    p: HorizonProblem, U: jax.Array, Y: jax.Array, S: jax.Array
-) -> tuple[jax.Array, jax.Array]:
-    """The gradient g (N, H m) and Gauss–Newton Hessian M (N, H m, H m) of J / 2."""
-    h = U.shape[0]
+def _gradient(p: HorizonProblem, U: jax.Array, Y: jax.Array, S: jax.Array) -> jax.Array:
+    """The gradient g (N, H m) of J / 2 at the plan U with predictions Y and
+    sensitivities S."""
     wq = _stage_weights(p)[:, None, None] * p.q  # (H, 1, n)
-    e = Y - p.target
-    g = jnp.einsum("hin,hinp->ip", wq * e, S)
-    M = jnp.einsum("hinp,hin,hinr->ipr", S, jnp.broadcast_to(wq, e.shape), S)
+    g = jnp.einsum("hin,hinp->ip", wq * (Y - p.target), S)
     du = U - jnp.concatenate([p.u_prev[None], U[:-1]])
     # d/dU of Σ ‖Δu‖²_R / 2 is R (Δu(j) − Δu(j+1)), with Δu(H) = 0
     g_du = p.r_du * (du - jnp.concatenate([du[1:], jnp.zeros_like(du[:1])]))
-    g = g + _flat(g_du + p.r_u * U)
+    return g + _flat(g_du + p.r_u * U)
+
+
+def _hessian(p: HorizonProblem, S: jax.Array) -> jax.Array:
+    """The Gauss–Newton Hessian M (N, H m, H m) of J / 2 from the sensitivities S."""
+    h = S.shape[0]
+    wq = jnp.broadcast_to(_stage_weights(p)[:, None, None] * p.q, S.shape[:3])
+    M = jnp.einsum("hinp,hin,hinr->ipr", S, wq, S)
     diff = np.eye(h) - np.eye(h, k=-1)  # first differences L, Δu = L U − e₀ u(k−1)
-    reg = jnp.kron(jnp.asarray(diff.T @ diff, U.dtype), jnp.diag(p.r_du)) + jnp.kron(
-        jnp.eye(h, dtype=U.dtype), jnp.diag(p.r_u)
+    reg = jnp.kron(jnp.asarray(diff.T @ diff, S.dtype), jnp.diag(p.r_du)) + jnp.kron(
+        jnp.eye(h, dtype=S.dtype), jnp.diag(p.r_u)
     )
-    return g, M + reg
+    return M + reg
 
 
 def _projected_direction(
@@ -234,7 +236,7 @@ def solve_horizon(
 
     def body(_: int, carry: tuple) -> tuple:
         U, Y, S, c, mu = carry
-        g, M = _normal_equations(p, U, Y, S)
+        g, M = _gradient(p, U, Y, S), _hessian(p, S)
         x = _flat(U)
         U_t = _unflat(jnp.clip(x + _projected_direction(g, M, x, lo_f, hi_f, mu), lo_f, hi_f), h)
         Y_t, S_t = linearise(fn, p, U_t)
@@ -273,8 +275,11 @@ def linearise_along(
     def stage(carry: tuple[jax.Array, jax.Array], inp: tuple) -> tuple:
         c, S = carry  # ŷ(j) = c + S U
         j, f_j, A_j, B_j, y_j, u_j = inp
-        c = f_j + p.bias + jnp.einsum("iab,ib->ia", A_j, c - y_j) - jnp.einsum(
-            "iab,ib->ia", B_j, u_j
+        c = (
+            f_j
+            + p.bias
+            + jnp.einsum("iab,ib->ia", A_j, c - y_j)
+            - jnp.einsum("iab,ib->ia", B_j, u_j)
         )
         S = jnp.einsum("iab,ibp->iap", A_j, S)
         S = jax.lax.dynamic_update_slice(S, B_j, (zero, zero, j * m))
@@ -308,10 +313,11 @@ def solve_rti(
     U0 = jnp.clip(Ubar, p.lo, p.hi)
     Y0 = predict(U0)
     c0 = horizon_cost(p, U0, Y0)
+    M = _hessian(p, S)  # the QP's Hessian: built once
 
     def body(_: int, carry: tuple) -> tuple:
         U, Y, c, mu = carry
-        g, M = _normal_equations(p, U, Y, S)
+        g = _gradient(p, U, Y, S)
         x = _flat(U)
         U_t = _unflat(jnp.clip(x + _projected_direction(g, M, x, lo_f, hi_f, mu), lo_f, hi_f), h)
         Y_t = predict(U_t)

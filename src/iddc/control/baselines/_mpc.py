@@ -57,6 +57,11 @@ __all__ = ["MPC", "MPCState"]
 #: Levenberg–Marquardt iterations of the one-step inversion that seeds the plan.
 _INVERSE_ITERATIONS = 20
 
+#: Iterations per step by solver: Gauss–Newton linearisations of the nonlinear
+#: problem; projected Newton iterations of the one QP of a real-time iteration (its
+#: warm start, the shifted last plan, usually has the right active set).
+_DEFAULT_ITERATIONS = {"gauss-newton": 5, "rti": 2}
+
 
 class MPCState(NamedTuple):
     """State of :class:`MPC` (H = horizon).
@@ -137,8 +142,9 @@ class MPC(Controller):
         input.
     terminal : float, default 1.0
         Weight w_H of the last stage relative to Q, > 0.
-    iterations : int, default 5
-        Projected Gauss–Newton iterations per solve.
+    iterations : int, optional
+        Iterations per solve: projected Gauss–Newton iterations (default 5), or with
+        ``solver="rti"`` projected Newton iterations of its QP (default 2).
     disturbance : bool, default True
         Estimate the model's bias and remove it (offset-free).
     memory : float > 1, default 50
@@ -221,7 +227,7 @@ class MPC(Controller):
         r_du: Any = 0.01,
         r_u: Any = 0.0,
         terminal: float = 1.0,
-        iterations: int = 5,
+        iterations: int | None = None,
         disturbance: bool = True,
         memory: float = 50.0,
         bias_filter: float = 0.0,
@@ -232,13 +238,15 @@ class MPC(Controller):
     ) -> None:
         n_agents, n, m = check_model(model, "MPC")
         self.horizon = check_iterations(horizon, "horizon")
+        self.solver = check_choice("solver", solver, ("gauss-newton", "rti"))
+        if iterations is None:
+            iterations = _DEFAULT_ITERATIONS[self.solver]
         self.iterations = check_iterations(iterations)
         if not isinstance(disturbance, bool | np.bool_):
             raise ParameterError(f"disturbance must be True or False; got {disturbance!r}")
         self.disturbance = bool(disturbance)
         self.coordination = check_choice("coordination", coordination, ("none", "jacobi"))
         self.sweeps = check_iterations(sweeps, "sweeps")
-        self.solver = check_choice("solver", solver, ("gauss-newton", "rti"))
         self.q = jnp.asarray(_weights("q", q, n, positive=True))
         self.r_du = jnp.asarray(_weights("r_du", r_du, m, positive=False))
         self.r_u = jnp.asarray(_weights("r_u", r_u, m, positive=False))
@@ -270,9 +278,7 @@ class MPC(Controller):
 
     def init(self, reference: jax.Array, y0: jax.Array) -> MPCState:
         """Û*(0 … T) for ``reference`` (T + 2, N, n) and the state before step 0."""
-        ref, y0 = check_reference(
-            reference, y0, self.model.graph.n_agents, self.model.n, "MPC"
-        )
+        ref, y0 = check_reference(reference, y0, self.model.graph.n_agents, self.model.n, "MPC")
         lo, hi = (jnp.asarray(b, ref.dtype) for b in (self.u_lower, self.u_upper))
         u_star, _ = reference_input_of(
             self.model, ref, lo, hi, self.neighbour_index, self.neighbour_mask,
