@@ -440,9 +440,7 @@ def controllers_for(plant: Plant) -> list[Controller]:
     return [
         FeedForward(plant, iterations=10),
         OneStepInverse(plant, iterations=10, compensation="residual", residual_filter=0.3),
-        MPC(plant, horizon=3, iterations=3),
-        MPC(plant, horizon=2, iterations=2, disturbance=False, coordination="jacobi"),
-        MPC(plant, horizon=3, iterations=2, solver="rti", coordination="jacobi"),
+        MPC(plant, horizon=2, iterations=2),  # its other modes: tests/test_mpc.py
         MFAC(plant, lam=0.2, rho=1.0),
         PID(plant, kp=2.0, ki=1.0, kd=0.5),
         PID(plant, kp=2.0, ki=1.0, form="velocity"),

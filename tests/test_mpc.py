@@ -3,6 +3,7 @@ its disturbance model, the one-step inverse as its H = 1 case, and its coordinat
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -192,9 +193,10 @@ def test_jacobi_exchange_predicts_the_coupled_neighbours() -> None:
         ctrl = MPC(plant, horizon=5, r_du=2.0, disturbance=False, coordination=coordination,
                    sweeps=4)  # fmt: skip
         state = ctrl.init(jnp.asarray(ref), jnp.asarray(y0))
+        step = eqx.filter_jit(type(ctrl).step)
         Y, preds, outs = jnp.asarray(y0), [], [np.asarray(y0)]
         for k in range(8):
-            u, state = ctrl.step(state, Observation(jnp.asarray(k), Y, jnp.ones(4, bool)))
+            u, state = step(ctrl, state, Observation(jnp.asarray(k), Y, jnp.ones(4, bool)))
             preds.append(np.asarray(state.predicted[1]))
             Y = plant.step(Y, u)
             outs.append(np.asarray(Y))
