@@ -22,7 +22,8 @@ table per condition of steady RMSE (mean over seeds) for ``paper``, ``plus``,
 feed-forward, the one-step inverse with and without residual compensation, the MPC,
 MFAC, PID and the oracle. The peers are tuned (:func:`iddc.tune` on the tuning seed,
 never an evaluation seed): MFAC and PID once per plant and condition, the residual
-filter of the one-step inverse and the MPC (horizon, r_du, memory: :func:`tune_mpc`)
+filter of the one-step inverse and the MPC (horizon, r_du, memory, bias_filter:
+:func:`tune_mpc`)
 per fitted model; every cell records the options it ran with.
 Used by ``benchmarks/robustness.py``.
 """
@@ -109,8 +110,8 @@ def tune_mpc(
     plant: Any, ref: np.ndarray, model: Any, *, steps: int, trials: int
 ) -> dict[str, Any]:
     """The MPC's best options over :data:`MPC_HORIZONS`: at each horizon ``trials``
-    // 2 (at least 1) closed loops of :func:`iddc.tune` (its r_du and memory), the
-    best score over all horizons kept."""
+    // 2 (at least 1) closed loops of :func:`iddc.tune` (its r_du, memory and
+    bias_filter), the best score over all horizons kept."""
     from .tuning import tune
 
     results = [tune("mpc", plant, ref, model=model, steps=steps, base={"horizon": h},
