@@ -13,7 +13,7 @@ from test_compile_once import new_programs
 import iddc
 from iddc import Graph, ParameterError, Plant
 from iddc.control import Observation, make_controller
-from iddc.control._horizon import HorizonProblem, rollout, solve_horizon, solve_rti
+from iddc.control._horizon import HorizonProblem, solve_horizon, solve_rti
 from iddc.control.baselines import MPC, OneStepInverse
 
 A = np.array([[0.6, 0.2], [-0.1, 0.5]])
@@ -37,6 +37,15 @@ def _problem(rng, box: float, H: int = 6, N: int = 3) -> HorizonProblem:
         q=jnp.asarray([1.0, 2.0]), r_du=jnp.asarray([0.1, 0.3]), r_u=jnp.asarray([0.01, 0.02]),
         terminal=jnp.asarray(5.0),
     )  # fmt: skip
+
+
+def _rollout(p: HorizonProblem, U) -> np.ndarray:
+    """The linear model's predictions ŷ(1 … H) of the plan U, step by step."""
+    y, out = np.asarray(p.y0), []
+    for j in range(U.shape[0]):
+        y = np.asarray(_linear(y, np.asarray(p.phi[j]), np.asarray(U[j]))) + np.asarray(p.bias)
+        out.append(y)
+    return np.stack(out)
 
 
 def _least_squares(p: HorizonProblem, i: int, box: float) -> np.ndarray:
@@ -93,7 +102,7 @@ def test_real_time_iteration_on_a_linear_model_is_exact_from_any_trajectory(box:
     U, _, Y = solve_rti(_linear, p, ybar, ubar, iterations=10)
     for i in range(3):
         np.testing.assert_allclose(np.asarray(U[:, i]), _least_squares(p, i, box), atol=1e-6)
-    np.testing.assert_allclose(np.asarray(Y), np.asarray(rollout(_linear, p, U)), atol=1e-10)
+    np.testing.assert_allclose(np.asarray(Y), _rollout(p, U), atol=1e-10)
 
 
 def _ring_plant(fn, *, bounds: float = 5.0, n: int = 2, m: int = 2, agents: int = 3, **kw):

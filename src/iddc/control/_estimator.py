@@ -68,6 +68,7 @@ __all__ = [
     "estimator_init",
     "estimator_update",
     "noise_variance",
+    "prior_variance",
     "steady_gain",
     "validation_variance",
 ]
@@ -169,6 +170,16 @@ def validation_variance(model: Any, n_agents: int, n: int, dtype: Any) -> jax.Ar
     if rmse is not None and rmse.shape in ((n_agents, n), (n_agents,)):
         var = np.broadcast_to((rmse**2).reshape(n_agents, -1), (n_agents, n)).copy()
     return jnp.asarray(var.astype(dtype))
+
+
+def prior_variance(model: Any, noise_std: Any, n_agents: int, n: int, dtype: Any) -> jax.Array:
+    """The bias filter's starting noise variance R₀ (N, n) in ``dtype``: the user's
+    ``noise_std`` squared if given (checked: a bad value raises ParameterError), else
+    the model's one-step error on its fit's held-out data (NaN where there is none)."""
+    noise_var = noise_variance(noise_std, n_agents, n)
+    if noise_var is None:
+        return validation_variance(model, n_agents, n, dtype)
+    return jnp.asarray(noise_var.astype(dtype))
 
 
 def noise_variance(noise_std: Any, n_agents: int, n: int) -> np.ndarray | None:

@@ -48,7 +48,6 @@ __all__ = [
     "horizon_cost",
     "linearise",
     "linearise_along",
-    "rollout",
     "solve_horizon",
     "solve_rti",
 ]
@@ -81,17 +80,6 @@ def _stage_weights(p: HorizonProblem) -> jax.Array:
     """(H,) w_j: 1, and the terminal weight at the last stage."""
     h = p.target.shape[0]
     return jnp.ones((h,), p.y0.dtype).at[-1].set(p.terminal)
-
-
-def rollout(fn: LocalFn, p: HorizonProblem, U: jax.Array) -> jax.Array:
-    """The predicted outputs ŷ(1 … H) (H, N, n) of the plan ``U`` (H, N, m)."""
-
-    def stage(y: jax.Array, inp: tuple[jax.Array, jax.Array]) -> tuple[jax.Array, jax.Array]:
-        phi, u = inp
-        y = fn(y, phi, u) + p.bias
-        return y, y
-
-    return jax.lax.scan(stage, p.y0, (p.phi, U))[1]
 
 
 def horizon_cost(p: HorizonProblem, U: jax.Array, Y: jax.Array) -> jax.Array:

@@ -36,8 +36,7 @@ from .._estimator import (
     EstimatorState,
     estimator_init,
     estimator_update,
-    noise_variance,
-    validation_variance,
+    prior_variance,
 )
 from .._horizon import HorizonProblem, solve_horizon, solve_rti
 from .._solvers import invert_local, with_dtype
@@ -255,18 +254,16 @@ class MPC(Controller):
         self.bias_filter = hyper(
             check_real("bias_filter", bias_filter, low=0.0, high=1.0, low_open=False)
         )
-        noise_var = noise_variance(noise_std, n_agents, n)
+        # the bias filter's starting noise level: the user's, else the fit's residuals
+        self._prior_var = prior_variance(
+            model, noise_std, n_agents, n, getattr(model, "dtype", None) or jnp.float32
+        )
         lo, hi = input_box(model, "MPC")
         self.model = model
         self.u_lower = jnp.asarray(lo)
         self.u_upper = jnp.asarray(hi)
         self.neighbour_index = jnp.asarray(model.graph.neighbour_index)
         self.neighbour_mask = jnp.asarray(model.graph.neighbour_mask)
-        dtype = getattr(model, "dtype", None) or jnp.float32
-        self._prior_var = (
-            validation_variance(model, n_agents, n, dtype)
-            if noise_var is None else jnp.asarray(noise_var.astype(dtype))
-        )  # fmt: skip
 
     @property
     def name(self) -> str:

@@ -57,8 +57,7 @@ from .._estimator import (
     EstimatorState,
     estimator_init,
     estimator_update,
-    noise_variance,
-    validation_variance,
+    prior_variance,
 )
 from .._solvers import chebyshev_nodes
 from ._compensation import compensated_reference_input, filtered_residual
@@ -311,7 +310,9 @@ class IDDOTTC(Controller):
             )
         if _real(memory) is None or not memory > 1:
             raise ParameterError(f"memory must be a number > 1 (steps); got {memory!r}")
-        noise_var = noise_variance(noise_std, n_agents, int(model.n))
+        dt = jnp.dtype(dtype or getattr(model, "dtype", None) or jnp.float32)
+        # the bias filter's starting noise level: the user's, else the fit's residuals
+        prior_var = prior_variance(model, noise_std, n_agents, int(model.n), dt)
         if _real(residual_filter) is None or not (0.0 <= residual_filter < 1.0):
             raise ParameterError(f"residual_filter must lie in [0, 1); got {residual_filter!r}")
         check_adaptation(adaptation, model, forgetting, adapt_rate)
@@ -321,7 +322,7 @@ class IDDOTTC(Controller):
             raise ParameterError(f"chunk_size must be None or an integer >= 1; got {chunk_size!r}")
         self.model = model
         self.beta = hyper(beta_v)
-        self.dtype = jnp.dtype(dtype or getattr(model, "dtype", None) or jnp.float32)
+        self.dtype = dt
         self.c = jnp.asarray(c_arr.astype(self.dtype))  # cast on the host: no compiled op
         self.eps = jnp.asarray(eps_arr.astype(self.dtype))
         self.feedback = feedback
@@ -334,11 +335,7 @@ class IDDOTTC(Controller):
         self.compensation = compensation
         self.residual_filter = hyper(residual_filter)
         self.memory = hyper(memory)
-        # the bias filter's starting noise level: the user's, else the fit's residuals
-        self._prior_var = (
-            validation_variance(model, n_agents, int(model.n), self.dtype)
-            if noise_var is None else jnp.asarray(noise_var.astype(self.dtype))
-        )  # fmt: skip
+        self._prior_var = prior_var
         self.adaptation = adaptation
         self.forgetting = hyper(forgetting)
         self.adapt_rate = hyper(adapt_rate)

@@ -63,5 +63,5 @@ def reference_input_of(
 ) -> tuple[jax.Array, jax.Array]:  # fmt: skip
     """:func:`reference_input` of ``model.local`` (a model or a plant), compiled once
     per model structure and horizon: every controller that needs Û* of the same model
-    (IDDOTTC, the feed-forward baseline) runs this one program."""
+    (IDDOTTC, the feed-forward baseline, the MPC) runs this one program."""
     return reference_input(model.local, reference, lo, hi, index, mask, iterations=iterations)
