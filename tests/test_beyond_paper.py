@@ -7,6 +7,7 @@ import functools
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _suite_models import suite_models
 
 import iddc
 from iddc import Graph, Plant, benchmarks
@@ -53,7 +54,7 @@ def steady(traj, skip=40):
 
 
 @pytest.mark.parametrize("feedback", ["measured", "predicted"])
-def test_residual_compensation_removes_a_constant_model_bias_exactly(feedback):
+def test_residual_compensation_removes_a_constant_model_bias_exactly(feedback, one_step_residual):
     model, plant = linear(), biased_linear()
     y0 = np.full((4, 1), 0.3)
     plain = iddc.simulate(
@@ -65,10 +66,16 @@ def test_residual_compensation_removes_a_constant_model_bias_exactly(feedback):
     )  # fmt: skip
     assert steady(plain) > 1e-2  # the paper's law keeps a bias
     assert steady(comp) < 1e-8  # compensation removes it
-    same_os = iddc.simulate(
-        plant, iddc.OneStepInverse(model, compensation="residual"), reference(), T, y0=y0
-    )
-    assert steady(same_os) < 1e-5
+    assert steady(one_step_residual) < 1e-5
+
+
+@pytest.fixture(scope="module")
+def one_step_residual():
+    """The one-step inverse with residual compensation on the biased plant (it has no
+    ``feedback`` option: one loop for both cases of the test above)."""
+    y0 = np.full((4, 1), 0.3)
+    ctrl = iddc.OneStepInverse(linear(), compensation="residual")
+    return iddc.simulate(biased_linear(), ctrl, reference(), T, y0=y0)
 
 
 @pytest.fixture(scope="module")
@@ -79,12 +86,22 @@ def fitted():
     return iddc.fit(data, hidden=(16,), epochs=60, seed=0, quiet=True, dtype=jnp.float64)
 
 
-def test_rls_adaptation_recovers_a_changed_input_gain(fitted):
+def changed() -> Plant:
+    """``linear()`` with its input gain 30 % higher (the adaptation tests' plant)."""
+    return linear(gain_scale=1.3, name="gain+30%")
+
+
+@pytest.fixture(scope="module")
+def fixed(fitted):
+    """The fitted model, not adapted, controlling ``changed()`` (both tests below)."""
+    ctrl = IDDOTTC(fitted, feedback="measured", dtype=jnp.float64)
+    return iddc.simulate(changed(), ctrl, reference(), T)
+
+
+def test_rls_adaptation_recovers_a_changed_input_gain(fitted, fixed):
     model = fitted
-    changed = linear(gain_scale=1.3, name="gain+30%")  # the plant's input gain steps up 30 %
     kw = {"feedback": "measured", "dtype": jnp.float64}
-    fixed = iddc.simulate(changed, IDDOTTC(model, **kw), reference(), T)
-    adapt = iddc.simulate(changed, IDDOTTC(model, adaptation="rls", forgetting=0.98, **kw),
+    adapt = iddc.simulate(changed(), IDDOTTC(model, adaptation="rls", forgetting=0.98, **kw),
                           reference(), T)  # fmt: skip
     # one-step prediction error |y(k) − ŷ(k)| of the model in use at step k
     pe_fixed = np.abs(fixed.Y[1:T] - fixed.diagnostics["y_hat"][1:T]).max(axis=(1, 2))
@@ -95,12 +112,10 @@ def test_rls_adaptation_recovers_a_changed_input_gain(fitted):
     assert steady(adapt) < 0.2 * steady(fixed)
 
 
-def test_sgd_adaptation_runs_and_reduces_prediction_error(fitted):
+def test_sgd_adaptation_runs_and_reduces_prediction_error(fitted, fixed):
     model = fitted
-    changed = linear(gain_scale=1.3)
     kw = {"feedback": "measured", "dtype": jnp.float64}
-    fixed = iddc.simulate(changed, IDDOTTC(model, **kw), reference(), T)
-    sgd = iddc.simulate(changed, IDDOTTC(model, adaptation="sgd", adapt_rate=0.05, **kw),
+    sgd = iddc.simulate(changed(), IDDOTTC(model, adaptation="sgd", adapt_rate=0.05, **kw),
                         reference(), T)  # fmt: skip
     assert sgd.ok and np.all(np.isfinite(sgd.Y))
     pe = lambda tr: np.abs(tr.Y[40:T] - tr.diagnostics["y_hat"][40:T]).mean()  # noqa: E731
@@ -108,12 +123,13 @@ def test_sgd_adaptation_runs_and_reduces_prediction_error(fitted):
 
 
 @pytest.mark.parametrize("name", ["ring4_siso", "coupled_mimo"])
-def test_plus_beats_paper_on_suite_plants(name):
+def test_plus_beats_paper_on_suite_plants(name, tmp_path_factory):
     info = benchmarks.info(name)
     plant = benchmarks.make(name)
     ref = benchmarks.default_reference(name, 200)
-    for seed in (0, 1):
-        model = iddc.fit(iddc.excite(plant, 3000, seed=seed), seed=seed, quiet=True)
+    # the default fit, iddc.fit(iddc.excite(plant, 3000, seed=seed), seed=seed), once
+    # per run and shared with test_closed_loop
+    for seed, model in suite_models(tmp_path_factory, name, (0, 1)).items():
         paper = iddc.simulate(plant, IDDOTTC.paper(model, c=info.c), ref, 200, seed=seed)
         plus = iddc.simulate(plant, IDDOTTC.plus(model, c=info.c), ref, 200, seed=seed)
         m_paper = paper.metrics()["overall"]["steady_rmse"]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from _suite_models import suite_models
 
 import iddc
 from iddc import benchmarks
@@ -13,14 +14,11 @@ STEPS = 150
 
 
 @pytest.fixture(scope="module", params=["ring4_siso", "coupled_mimo"])
-def fitted(request):
+def fitted(request, tmp_path_factory):
+    """The default fit, ``iddc.fit(iddc.excite(plant, 3000, seed=seed), seed=seed)``, for
+    each seed; fitted once per run and shared with ``test_beyond_paper``."""
     name = request.param
-    plant = benchmarks.make(name)
-    models = {}
-    for seed in SEEDS:
-        ds = iddc.excite(plant, 3000, seed=seed)
-        models[seed] = iddc.fit(ds, seed=seed, quiet=True)
-    return name, plant, models
+    return name, benchmarks.make(name), suite_models(tmp_path_factory, name, SEEDS)
 
 
 def test_default_fit_reaches_five_percent_of_output_std(fitted):
