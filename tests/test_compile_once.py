@@ -212,8 +212,27 @@ def test_the_precompiled_untrained_model_serves_the_fitted_one(ring4) -> None:
     plant, (m0, _), ref = ring4["plant"], ring4["models"], ring4["ref"]
     untrained = iddc.Model.untrained(plant.graph, plant.n, plant.m, hidden=(8, 8),
                                      u_bounds=(plant.u_lower, plant.u_upper))  # fmt: skip
-    for make in (lambda m: iddc.IDDOTTC(m, c=-0.3), lambda m: iddc.IDDOTTC.plus(m, c=-0.3)):
+    # alpha_grid=14 (a static option) is used by no other test here: the programs the
+    # fitted model finds are the untrained model's, whatever ran before
+    for make in (lambda m: iddc.IDDOTTC(m, c=-0.3, alpha_grid=14),
+                 lambda m: iddc.IDDOTTC.plus(m, c=-0.3, alpha_grid=14)):  # fmt: skip
         iddc.simulate(plant, make(untrained), ref, 40)
         with new_programs() as count:
             assert iddc.simulate(plant, make(m0), ref, 40).ok
         assert count["n"] == 0
+
+
+def test_horizons_of_one_bucket_share_the_loop_and_agree_step_for_step(ring4) -> None:
+    """Controllers keep the reference in their state, padded to whole chunks of steps
+    (64 rows): horizons 30 and 60 (32 and 62 rows) run one program, and the shorter
+    run is the longer one's first 30 steps, bitwise (the padding is never read)."""
+    m0 = ring4["models"][0]
+    ref = benchmarks.default_reference("ring4_siso", 60)
+    noisy = benchmarks.make("ring4_siso", noise_std=0.01)
+    short = iddc.simulate(noisy, iddc.IDDOTTC(m0, c=-0.25, alpha_grid=10), ref[:32], 30, seed=3)
+    with new_programs() as count:
+        long = iddc.simulate(noisy, iddc.IDDOTTC(m0, c=-0.25, alpha_grid=10), ref, 60, seed=3)
+    assert count["n"] == 0
+    assert short.ok and long.ok and long.steps == 60
+    np.testing.assert_array_equal(short.Y, long.Y[:31])
+    np.testing.assert_array_equal(short.U, long.U[:30])

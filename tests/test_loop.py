@@ -149,7 +149,12 @@ def test_state_k_diagnostics_and_the_record(ring4) -> None:
     # hand-worked PI step from rest: u = (kp + ki) e(0), e(0) = y*(0), clipped to D_u
     np.testing.assert_allclose(u0, np.clip(0.8 * ref[0], plant.u_lower, plant.u_upper), rtol=1e-6)
     assert isinstance(loop.diagnostics["saturated"], np.ndarray)
-    assert int(loop.state.reference.shape[0]) == T + 2
+    # the state holds the reference padded to whole chunks (one program per bucket of
+    # horizons), its last row repeated
+    rows = np.asarray(loop.state.reference)
+    assert rows.shape[0] == -(-(T + 2) // 64) * 64 and rows.shape[0] >= T + 2
+    np.testing.assert_array_equal(rows[: T + 2], np.asarray(ref, rows.dtype)[: T + 2])
+    np.testing.assert_array_equal(rows[T + 2 :], np.broadcast_to(rows[T + 1], rows[T + 2 :].shape))
     loop(np.ones((4, 1)))
     assert loop.trajectory().steps == 1  # the last input's outcome not measured yet
     traj = loop.trajectory(np.ones((4, 1)))

@@ -40,8 +40,11 @@ __all__ = [
     "beyond_bound",
     "can_compile",
     "init_controller",
+    "noise_keys",
     "nonfinite_input",
     "nonfinite_output",
+    "padded_reference",
+    "padded_rows",
     "run",
     "run_chunk",
     "start",
@@ -74,13 +77,55 @@ class Carry(NamedTuple):
     u_past: jax.Array | None = None
 
 
+def padded_rows(rows: int) -> int:
+    """``rows`` rounded up to a multiple of :data:`CHUNK` (at least one chunk)."""
+    return max(1, -(-int(rows) // CHUNK)) * CHUNK
+
+
+def padded_reference(reference: jax.Array) -> jax.Array:
+    """``reference`` (T + 2, N, n) with its last row repeated up to
+    :func:`padded_rows` rows.
+
+    Every controller keeps the reference in its state, so its row count is part of
+    the state's shape, and so of every compiled program that carries the state: one
+    program per horizon. Padded, the horizons of one bucket (T + 2 ≤ 64, ≤ 128, …)
+    share the programs. Rows 0 … T + 1 are the reference itself, and a controller
+    that looks past the end (an MPC horizon) reads the last row, as it would by
+    clamping its index: the inputs are the same bitwise for any padding.
+    """
+    rows = reference.shape[0]
+    extra = padded_rows(rows) - rows
+    if extra == 0:
+        return jnp.asarray(reference)
+    if isinstance(reference, jax.core.Tracer):  # inside a caller's jit
+        return jnp.concatenate([reference, jnp.repeat(reference[-1:], extra, axis=0)])
+    # on the host: a transfer, not small compiled programs of their own per horizon
+    host = np.asarray(reference)
+    pad = np.broadcast_to(host[-1:], (extra, *host.shape[1:]))
+    return jnp.asarray(np.concatenate([host, pad]))
+
+
+def noise_keys(seed: int, count: int) -> jax.Array:
+    """At least ``count`` keys whose first ``count`` are
+    ``jax.random.split(jax.random.key(seed), count)``: :func:`padded_rows` keys, so
+    that the split is one compiled program per bucket, not one per horizon. (With
+    JAX's partitionable threefry, its default, key i does not depend on the number
+    split; without it exactly ``count`` are split.)"""
+    root = jax.random.key(int(seed))
+    if not jax.config.jax_threefry_partitionable:
+        return jax.random.split(root, count)
+    return jax.random.split(root, padded_rows(count))
+
+
 def init_controller(controller: Controller, reference: jax.Array, y0: jax.Array) -> Any:
-    """``controller.init``, compiled once per controller structure (both loops use it).
+    """``controller.init`` on the padded reference (:func:`padded_reference`),
+    compiled once per controller structure (both loops and :class:`iddc.Loop` use it).
 
     A controller whose ``init`` is built of compiled programs of its own
     (``compiled_init``) is called as it is, so that its programs are shared with
     other controllers instead of being inlined into one program per controller.
     """
+    reference = padded_reference(reference)
     if type(controller).compiled_init:
         return controller.init(reference, y0)
     return _init(controller, reference, y0)
@@ -298,7 +343,7 @@ def run(
     step_keys = raw[np.minimum(ks + 1, steps)]
     other = None if changed is plant else changed
     carry, y0_meas, held0 = start(
-        plant, controller, jnp.asarray(ref, dtype), jnp.asarray(Y, dtype), raw[0]
+        plant, controller, np.asarray(ref, dtype), jnp.asarray(Y, dtype), raw[0]
     )
     state = widened(controller, carry.state, Observation(ks[0], carry.y_meas, carry.valid))
     if state is None:
@@ -317,7 +362,8 @@ def run(
             bar[0].update(bar[1], advance=min(L, steps - c * L))
         code = int(carry.code)
         k_sl = ks[sl][ks[sl] < steps]
-        err = np.abs(np.asarray(out["Y"][: k_sl.size], float) - ref[k_sl + 1])
+        # (a host copy first: slicing on the device compiles one program per length)
+        err = np.abs(np.asarray(out["Y"], float)[: k_sl.size] - ref[k_sl + 1])
         over = np.flatnonzero(err.max(axis=(1, 2), initial=0.0) > divergence_bound)
         k_over = int(k_sl[over[0]]) if over.size else steps
         k_stop = int(carry.stop) if code != RUNNING else steps

@@ -265,7 +265,7 @@ def simulate(
         )
     Y = np.asarray(plant.y0 if y0 is None else plant._initial(y0), float)
     dtype = _rollout.working_dtype(controller)
-    keys = jax.random.split(jax.random.key(int(seed)), steps + 1)
+    keys = _rollout.noise_keys(int(seed), steps + 1)
     plants = {id(plant): plant, id(changed): changed}.values()
     for p in plants:  # a black-box plant with internal state restarts at y(0)
         if isinstance(p, BlackBoxPlant):
@@ -322,7 +322,7 @@ def _run_loop(
             break
         if state is None:
             state = _rollout.init_controller(
-                controller, jnp.asarray(ref, dtype), jnp.asarray(y_meas, dtype)
+                controller, np.asarray(ref, dtype), jnp.asarray(y_meas, dtype)
             )
         obs = Observation(jnp.asarray(k, jnp.int32), jnp.asarray(y_meas, dtype), jnp.asarray(valid))
         u, state, diag = _controller_step(controller, state, obs, jnp.asarray(1, jnp.int32))
