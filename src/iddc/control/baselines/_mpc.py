@@ -183,7 +183,7 @@ class MPC(Controller):
 
     Examples
     --------
-    >>> import jax.numpy as jnp
+    >>> import jax, jax.numpy as jnp
     >>> from iddc import Graph, Plant
     >>> from iddc.control._base import Observation
     >>> from iddc.control.baselines import MPC
@@ -191,8 +191,9 @@ class MPC(Controller):
     ...                          n=1, m=1, u_bounds=(-1, 1))
     >>> ctrl = MPC(plant, horizon=1, r_du=0.0, disturbance=False)
     >>> state = ctrl.init(jnp.full((4, 3, 1), 0.2), jnp.zeros((3, 1)))
-    >>> u, state = ctrl.step(state, Observation(jnp.asarray(0), jnp.zeros((3, 1)),
-    ...                                         jnp.ones(3, bool)))
+    >>> step = jax.jit(MPC.step)  # one program (eager, each operation dispatches alone)
+    >>> u, state = step(ctrl, state, Observation(jnp.asarray(0), jnp.zeros((3, 1)),
+    ...                                          jnp.ones(3, bool)))
     >>> [round(float(v), 4) for v in u[:, 0]]
     [0.2, 0.2, 0.2]
     """
