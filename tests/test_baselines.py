@@ -233,7 +233,7 @@ def test_oracle_tracks_a_reachable_reference() -> None:
 
 def test_one_step_inverse_with_the_exact_model_is_the_oracle() -> None:
     plant = nonlinear_ring_plant()
-    steps = 25
+    steps = 30  # as in test_oracle_tracks_a_reachable_reference: its Oracle loop is reused
     ref = sinusoid_reference(steps, 4, 1, amplitude=0.6)
     y0 = np.full((4, 1), 0.3)
     exact = closed_loop(OneStepInverse(plant), plant, ref, y0, steps)

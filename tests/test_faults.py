@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from typing import Any, NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -44,10 +45,13 @@ class _State(NamedTuple):
 
 
 class Probe(Controller):
-    """A controller that records what it was shown and outputs ``u_of(k)``."""
+    """A controller that records what it was shown and outputs ``u_of(k)``.
 
-    u_value: float = 0.0
-    nan_at: int = -1
+    ``u_value`` and ``nan_at`` are array leaves, not static fields: every Probe on
+    one plant shares one compiled loop, whatever the values."""
+
+    u_value: jax.Array = eqx.field(default=0.0, converter=jnp.asarray)
+    nan_at: jax.Array = eqx.field(default=-1, converter=jnp.asarray)
 
     @property
     def name(self) -> str:
@@ -163,7 +167,9 @@ def test_a_plant_step_that_raises_ends_the_run_with_a_status_keeping_every_step(
     assert traj.status == Status.PLANT_FAILED and not traj.ok
     assert "step 7: ConnectionError: actuator bus timed out" in traj.message
     assert traj.steps == 7 and traj.Y.shape == (8, 3, 1) and traj.held.shape == (8, 3)
-    full = iddc.simulate(base, iddc.IDDOTTC(base, c=-0.3), reference(), STEPS)
+    # the fault-free run, compiled; 15 steps (past the fault at 7) share its program
+    # with test_saturation_is_flagged_for_every_controller_kind[iddottc]
+    full = iddc.simulate(base, iddc.IDDOTTC(base, c=-0.3), reference(), 15)
     np.testing.assert_array_equal(traj.Y, full.Y[:8])  # everything up to the fault is kept
     np.testing.assert_array_equal(traj.U, full.U[:7])
     for key, series in traj.diagnostics.items():

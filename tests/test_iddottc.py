@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -199,7 +200,7 @@ def test_bounded_scalar_min_matches_brute_force():
     def objective(x):
         return jnp.abs(jnp.sin(a * x + b) + c * x)  # smooth, possibly with a root
 
-    alpha, val = bounded_scalar_min(objective, (50,), jnp.float64)
+    alpha, val = jax.jit(lambda: bounded_scalar_min(objective, (50,), jnp.float64))()
     grid = jnp.linspace(1e-6, 1 - 1e-6, 20001)
     brute = jax.vmap(lambda t: objective(jnp.full((50,), t)))(grid).min(axis=0)
     assert np.all(np.asarray(val) <= np.asarray(brute) + 1e-4)
@@ -223,7 +224,8 @@ def test_alpha_hat_matches_grid_search_on_nonlinear_model():
     err = y - y_star
     b = IDDOTTC(plant, dtype=jnp.float64).initial_gain()
     target = jnp.asarray(rng.uniform(-1, 1, (4, 1)))
-    alpha, g_hat, resid = estimate_g_hat(plant.local, x_star, x, err, b, target, GRAPH)
+    alpha, g_hat, resid = eqx.filter_jit(estimate_g_hat)(plant.local, x_star, x, err, b, target,
+                                                         GRAPH)  # fmt: skip
     # brute force: the residual of row (i, 0) on a fine grid of α shared by all rows
     dense_err = np.asarray(err).ravel()
 
@@ -269,7 +271,7 @@ def test_true_mean_value_alpha_is_one_half_for_a_quadratic():
     ys = [jnp.asarray(rng.uniform(-1, 1, (4, 1))) for _ in range(4)]
     x_star = Regressor(ys[0], gather_neighbours(idx, mask, ys[0]), ys[1])
     x = Regressor(ys[2], gather_neighbours(idx, mask, ys[2]), ys[3])
-    alpha, resid = true_mean_value_alpha(plant.local, x_star, x)
+    alpha, resid = eqx.filter_jit(true_mean_value_alpha)(plant.local, x_star, x)
     np.testing.assert_allclose(alpha, 0.5, atol=1e-5)
     assert float(jnp.max(resid)) < 1e-5
 
@@ -400,7 +402,7 @@ def test_interpolated_root_or_min_is_exact_for_polynomials():
     quad = [np.poly1d([1.0, -2 * c, c * c + 0.01 + 0.1 * rng.uniform()]) for c in roots]
     polys = cubic + quad
     values = jnp.asarray(np.stack([[q(float(t)) for q in polys] for t in nodes]))
-    alpha, val = interpolated_root_or_min(values, nodes)
+    alpha, val = jax.jit(functools.partial(interpolated_root_or_min, nodes=nodes))(values)
     alpha, val = np.asarray(alpha), np.asarray(val)
     np.testing.assert_allclose(alpha[:40], roots, atol=1e-12)
     assert np.all(val[:40] < 1e-13)
@@ -433,7 +435,7 @@ def test_interpolated_root_or_min_converges_with_nodes():
     for count in (8, 12, 16):
         nodes = chebyshev_nodes(count, jnp.float64)
         values = jax.vmap(lambda t: signed(jnp.full((200,), t)))(nodes)
-        alpha, _ = interpolated_root_or_min(values, nodes)
+        alpha, _ = jax.jit(functools.partial(interpolated_root_or_min, nodes=nodes))(values)
         true = np.asarray(jnp.abs(signed(alpha)))  # the real residual at the interpolated α
         errors.append(np.max(true - brute))
     # geometric convergence in the number of nodes (|a| <= 3: analytic, moderate frequency)
@@ -465,7 +467,8 @@ def test_lanczos_spectral_norm_matches_dense_svd():
 
 @pytest.fixture(scope="module")
 def ring6():
-    """scalable_ring with 6 agents and a model fitted on it (shared by both cases)."""
+    """scalable_ring with 6 agents and a model fitted on it (shared by the reverse-mode
+    Jacobian and pull-back tests)."""
     import iddc
     from iddc import benchmarks
 
@@ -506,19 +509,16 @@ def test_reverse_mode_jacobian_rows_equal_forward_mode(ring6, with_extra):
             np.testing.assert_allclose(a, b, atol=1e-12)
 
 
-def test_transposed_kernel_pullback_gives_the_parameter_gradient_too():
+def test_transposed_kernel_pullback_gives_the_parameter_gradient_too(ring6):
     """The custom pull-back of the reverse-mode form is the true VJP in every argument:
     its parameter gradient equals plain autodiff's (so nothing trained through it is
-    silently wrong)."""
-    import iddc
-    from iddc import benchmarks
-    plant = benchmarks.make("scalable_ring", n_agents=5)
-    model = iddc.fit(iddc.excite(plant, 100, seed=1), hidden=(8,), epochs=1, quiet=True,
-                     dtype=jnp.float64)  # fmt: skip
+    silently wrong). (The module's fitted model: two hidden layers, fitted normalisation.)"""
+    plant, model = ring6
     form = model.agent_form(reverse=True)  # no fast path: z(v(0)) computed, exact gradients
     rng = np.random.default_rng(0)
-    d_max = plant.graph.max_degree
-    y, phi, u = (jnp.asarray(rng.normal(size=s)) for s in ((5, 2), (5, d_max, 2), (5, 2)))
+    n_agents, d_max = plant.n_agents, plant.graph.max_degree
+    y, phi, u = (jnp.asarray(rng.normal(size=s))
+                 for s in ((n_agents, 2), (n_agents, d_max, 2), (n_agents, 2)))  # fmt: skip
 
     def loss(params, reverse):
         leaves = (params, *form.leaves[1:])
@@ -588,7 +588,7 @@ def _two_root_case(alpha_grid: int, t: float):
     plant = _sine_plant()
     ctrl = IDDOTTC(plant, c=-0.3, dtype=jnp.float64, feedback="measured", alpha_grid=alpha_grid)
     ref = jnp.zeros((6, 3, 1), jnp.float64)
-    st = ctrl.init(ref, jnp.zeros((3, 1), jnp.float64))
+    st = _jit_init(ctrl, ref, jnp.zeros((3, 1), jnp.float64))
     y_prev = jnp.asarray([[1.2], [0.0], [0.0]])
     st = st._replace(
         k=jnp.asarray(2, jnp.int32), y_prev=y_prev, e_prev=y_prev - ref[1],
@@ -597,8 +597,14 @@ def _two_root_case(alpha_grid: int, t: float):
     )  # fmt: skip
     y = jnp.asarray([[t], [0.0], [0.0]])
     obs = Observation(jnp.asarray(2, jnp.int32), y, jnp.ones(3, bool))
-    u, new = ctrl.step(st, obs)
+    u, new = _jit_step(ctrl, st, obs)
     return plant, st, np.asarray(u), float(new.diagnostics.alpha[0, 0])
+
+
+# The step and init as users' loops run them (compiled; once per alpha_grid, shared by
+# both values of t), instead of op by op.
+_jit_step = eqx.filter_jit(lambda ctrl, state, obs: ctrl.step(state, obs))
+_jit_init = eqx.filter_jit(lambda ctrl, ref, y0: ctrl.init(ref, y0))
 
 
 @pytest.mark.parametrize("t", [0.5, -1.5])
@@ -653,10 +659,10 @@ def test_both_root_solvers_take_the_root_nearest_half():
     for count in (12, 24):
         nodes = chebyshev_nodes(count, jnp.float64)
         values = jax.vmap(lambda a: signed(jnp.full((5,), a)))(jnp.asarray(nodes))
-        alpha, val = interpolated_root_or_min(values, nodes)
+        alpha, val = jax.jit(functools.partial(interpolated_root_or_min, nodes=nodes))(values)
         np.testing.assert_allclose(np.asarray(alpha), [*expect, 0.3], atol=1e-9)
         assert float(val[4]) == pytest.approx(0.01, rel=1e-9)
-    alpha, val = bounded_root_or_min(signed, (5,), jnp.float64)
+    alpha, val = jax.jit(lambda: bounded_root_or_min(signed, (5,), jnp.float64))()
     np.testing.assert_allclose(np.asarray(alpha[:4]), expect, atol=1e-9)
     assert float(alpha[4]) == pytest.approx(0.3, abs=1e-4) and float(val[4]) < 0.01 + 1e-8
 

@@ -90,7 +90,8 @@ def closed_loop_step(plant, ctrl, state, y, past, k):
 def simulate(plant, ctrl, ref, y0=None, *, record=False):
     """The lag plant in closed loop (before the start Y(−j) = y(0), U(−j) = 0).
     Returns the outputs Y(0 … T) and, with ``record``, the inputs U(0 … T−1) and the
-    states before each step."""
+    controller states before each step and after the last (T + 1 of them: the step
+    from ``states[k]`` at y(k) gave U(k) and ``states[k + 1]``)."""
     n_agents = plant.graph.n_agents
     y = jnp.zeros((n_agents, 1)) if y0 is None else y0
     past = History(y[None], jnp.zeros((1, n_agents, 1)))
@@ -101,6 +102,7 @@ def simulate(plant, ctrl, ref, y0=None, *, record=False):
         u, state, y, past = closed_loop_step(plant, ctrl, state, y, past, jnp.asarray(k))
         us.append(u)
         ys.append(y)
+    states.append(state)
     out = np.asarray(jnp.stack(ys))
     return (out, np.asarray(jnp.stack(us)), states) if record else out
 
@@ -135,12 +137,14 @@ def test_iddottc_step_matches_naive_reference_on_a_lag_plant(feedback, norm):
                    alpha_refine=10, dtype=jnp.float64)  # fmt: skip
     ref = jnp.asarray(0.4 + 0.2 * np.sin(0.3 * np.arange(8)))[:, None, None] * jnp.ones((1, 4, 1))
     y0 = jnp.asarray([[0.1], [-0.2], [0.3], [0.0]])
-    ys, _, states = simulate(plant, ctrl, ref, y0, record=True)
-    naive, step = NaiveIDDOTTC(ctrl), eqx.filter_jit(ctrl.step)
+    # the batched step's U(k) and new state are those of the compiled closed loop (the
+    # step from states[k] at y(k)): no second program for the step alone
+    ys, us, states = simulate(plant, ctrl, ref, y0, record=True)
+    naive = NaiveIDDOTTC(ctrl)
     smask = np.asarray(PADDED.support_mask)[..., None, None]
-    for k, state in enumerate(states):
+    for k, state in enumerate(states[:-1]):
         obs = Observation(jnp.asarray(k), jnp.asarray(ys[k]), jnp.ones(4, bool))
-        u_b, s_b = step(state, obs)
+        u_b, s_b = us[k], states[k + 1]
         u_n, s_n = naive.step(state, obs)
         diffs = [np.max(np.abs(np.asarray(u_b) - u_n))]
         for name in ("b_prev", "g_check", "g_prev"):
@@ -215,8 +219,8 @@ def test_one_step_inverse_hand_worked_on_a_linear_lag_plant():
     0.5 = 0.6 y(k) − 0.25 y(k−1) + 0.1 φ(k) + 0.05 φ(k−1) + u + 0.4 u(k−1) gives
     u(0) = 0.5, u(1) = 0.5 − 0.3 − 0.05 − 0.2 = −0.05,
     u(2) = 0.5 − (0.3 − 0.125 + 0.05 + 0.025 − 0.02) = 0.27, and y(k) = 0.5 from k = 1."""
-    plant = lag_plant(nl=0.0)
-    ys, us, _ = simulate(plant, OneStepInverse(plant), constant_reference(0.5, 6), record=True)
+    plant = lag_plant(nl=0.0)  # the closed-loop tests' horizon T: their compiled programs
+    ys, us, _ = simulate(plant, OneStepInverse(plant), constant_reference(0.5, T), record=True)
     np.testing.assert_allclose(us[:3, :, 0], np.repeat([[0.5], [-0.05], [0.27]], 3, 1), atol=1e-12)
     np.testing.assert_allclose(ys[1:], 0.5, atol=1e-12)
 
@@ -226,12 +230,12 @@ def test_reference_input_is_quasi_steady_for_lags():
     constant y* = 0.5 on the linear plant, 0.5 = (0.6 − 0.25 + 0.1 + 0.05) 0.5 + 1.4 u,
     u = 0.25 / 1.4, at every step (and the model's residual there is zero)."""
     plant = lag_plant(nl=0.0)
-    state = FeedForward(plant).init(constant_reference(0.5, 5), jnp.zeros((3, 1)))
+    ref = constant_reference(0.5, T)  # the closed-loop tests' horizon: their programs
+    state = FeedForward(plant).init(ref, jnp.zeros((3, 1)))
     np.testing.assert_allclose(state.reference_input, 0.25 / 1.4, atol=1e-12)
     assert float(jnp.max(state.cost)) < 1e-20
     ctrl = IDDOTTC(plant, dtype=jnp.float64)
-    np.testing.assert_allclose(ctrl.init(constant_reference(0.5, 5), jnp.zeros((3, 1))).u_star,
-                               0.25 / 1.4, atol=1e-12)  # fmt: skip
+    np.testing.assert_allclose(ctrl.init(ref, jnp.zeros((3, 1))).u_star, 0.25 / 1.4, atol=1e-12)
 
 
 # ------------------------------------------------------------- the MPC's lagged horizon
@@ -258,7 +262,8 @@ def test_mpc_lagged_horizon_prediction_against_a_hand_rollout():
     )  # fmt: skip
     plan = LagPlan(History(jnp.asarray(y_before[None]), jnp.asarray(u_before[None])),
                    jnp.asarray(assumed), jnp.asarray(7))  # fmt: skip
-    Y = np.asarray(rollout_lagged(plant, p, plan, jnp.asarray(U)))
+    rollout = eqx.filter_jit(rollout_lagged)  # one program for the 1 + 2 H rollouts
+    Y = np.asarray(rollout(plant, p, plan, jnp.asarray(U)))
 
     a1, a2, c0, c1, b0, b1 = COEF
     nl = 0.1
@@ -276,12 +281,12 @@ def test_mpc_lagged_horizon_prediction_against_a_hand_rollout():
     np.testing.assert_allclose(Y[..., 0], hand, atol=1e-13)
     assert d_max == 2
 
-    _, S = linearise_lagged(plant, p, plan, jnp.asarray(U))
+    _, S = eqx.filter_jit(linearise_lagged)(plant, p, plan, jnp.asarray(U))
     h = 1e-6
     for col in range(H):
         dU = np.zeros_like(U)
         dU[col] = h
-        up, down = (rollout_lagged(plant, p, plan, jnp.asarray(U + s * dU)) for s in (1, -1))
+        up, down = (rollout(plant, p, plan, jnp.asarray(U + s * dU)) for s in (1, -1))
         fd = (np.asarray(up) - np.asarray(down)) / (2 * h)
         np.testing.assert_allclose(np.asarray(S)[..., 0, col], fd[..., 0], atol=1e-8)
 
@@ -373,19 +378,27 @@ def lag_model():
                            dtype=jnp.float64)  # fmt: skip
 
 
+def learned_iddottc(model, chunk_size):
+    """IDDOTTC on the learned model, the options of the naive comparison (24 grid
+    points, 10 refinements; the same options, the same compiled loop)."""
+    return IDDOTTC(model, alpha_grid=24, alpha_refine=10, chunk_size=chunk_size,
+                   dtype=jnp.float64)  # fmt: skip
+
+
 def test_iddottc_with_a_learned_lag_model_matches_naive_reference(lag_model):
     """The learned (2, 2) model, bound by ``Model.at``, through the batched step and
     the per-agent reference (which binds it agent by agent): the same U(k), B(k),
     Ǧ(k), Ĝ(k−1), Ŷ(k) along a closed loop, to 1e-8."""
     plant, model = lag_model
-    ctrl = IDDOTTC(model, alpha_grid=24, alpha_refine=10, dtype=jnp.float64)
+    ctrl = learned_iddottc(model, chunk_size=None)  # the chunk test's loop: one program
     ref = constant_reference(0.5, 6)
-    ys, _, states = simulate(plant, ctrl, ref, record=True)
-    naive, step = NaiveIDDOTTC(ctrl), eqx.filter_jit(ctrl.step)
+    # the batched step's U(k) and new state: those of the compiled closed loop
+    ys, us, states = simulate(plant, ctrl, ref, record=True)
+    naive = NaiveIDDOTTC(ctrl)
     smask = np.asarray(RING.support_mask)[..., None, None]
-    for k, state in enumerate(states):
+    for k, state in enumerate(states[:-1]):
         obs = Observation(jnp.asarray(k), jnp.asarray(ys[k]), jnp.ones(3, bool))
-        (u_b, s_b), (u_n, s_n) = step(state, obs), naive.step(state, obs)
+        (u_b, s_b), (u_n, s_n) = (us[k], states[k + 1]), naive.step(state, obs)
         diffs = [np.max(np.abs(np.asarray(u_b) - u_n))]
         for name in ("b_prev", "g_check", "g_prev"):
             a, b = np.asarray(getattr(s_b, name)), np.asarray(getattr(s_n, name))
@@ -417,8 +430,8 @@ def test_lag_model_passes_in_chunks_of_agents_give_the_same_loop(lag_model):
     batch give the same closed loop."""
     plant, model = lag_model
     ref = constant_reference(0.5, 6)
-    one = simulate(plant, IDDOTTC(model, chunk_size=None, dtype=jnp.float64), ref)
-    chunked = simulate(plant, IDDOTTC(model, chunk_size=2, dtype=jnp.float64), ref)
+    one = simulate(plant, learned_iddottc(model, chunk_size=None), ref)
+    chunked = simulate(plant, learned_iddottc(model, chunk_size=2), ref)
     np.testing.assert_allclose(chunked, one, atol=1e-12, rtol=0)
 
 

@@ -113,15 +113,31 @@ def _ring_plant(fn, *, bounds: float = 5.0, n: int = 2, m: int = 2, agents: int 
     return Plant.from_local(Graph.ring(agents), fn, n=n, m=m, u_bounds=(-bounds, bounds), **kw)
 
 
-def _half_y_plus_u(y, phi, u):
-    return 0.5 * y + u
+def _uncoupled(y, phi, u, p):
+    """y' = p0 y + p1 tanh(y) + p2 u + p3: the uncoupled plants and models below are
+    this one function with other parameters (a leaf), so that their closed loops of
+    one controller structure share one compiled program."""
+    return p[0] * y + p[1] * jnp.tanh(y) + p[2] * u + p[3]
+
+
+def _uncoupled_plant(*coef: float, bounds: float = 1.0, **kw) -> Plant:
+    """:func:`_uncoupled` with coefficients ``coef`` (p0 … p3) on the ring of 3."""
+    return _ring_plant(_uncoupled, n=1, m=1, bounds=bounds, params=jnp.asarray(coef), **kw)
 
 
 @functools.cache
 def _simple_plant() -> Plant:
     """y' = 0.5 y + u on a ring of 3, |u| <= 1: one instance (and one set of compiled
     programs) for every test that uses this plant."""
-    return _ring_plant(_half_y_plus_u, n=1, m=1, bounds=1.0)
+    return _uncoupled_plant(0.5, 0.0, 1.0, 0.0)
+
+
+#: the closed loops' horizon T: one reference length, so one controller state shape
+STEPS = 60
+
+
+def _tanh_cubic(y, phi, u):
+    return 0.6 * jnp.tanh(y) + 0.2 * phi[:, 0] + u + 0.1 * u**3
 
 
 @pytest.mark.parametrize("solver", ["gauss-newton", "rti"])
@@ -136,7 +152,8 @@ def test_controller_plan_is_the_closed_form_optimum_of_its_stated_problem(solver
     ref = jnp.asarray(0.3 * rng.normal(size=(8, 3, 2)))
     y0 = jnp.asarray(0.5 * rng.normal(size=(3, 2)))
     state = ctrl.init(ref, y0)
-    u, new = ctrl.step(state, Observation(jnp.asarray(0), y0, jnp.ones(3, bool)))
+    # compiled as one program (as every loop runs it): faster than op by op
+    u, new = eqx.filter_jit(ctrl.step)(state, Observation(jnp.asarray(0), y0, jnp.ones(3, bool)))
     idx = np.asarray(plant.graph.neighbour_index)[:, :1]
     phi = np.stack([np.asarray(y0)[idx]] + [np.asarray(ref[j])[idx] for j in range(1, H)])
     p = HorizonProblem(
@@ -152,9 +169,9 @@ def test_controller_plan_is_the_closed_form_optimum_of_its_stated_problem(solver
 
 
 def test_inputs_never_leave_the_box_for_an_unreachable_reference() -> None:
-    plant = _ring_plant(lambda y, phi, u: 0.5 * jnp.tanh(y) + 0.2 * u, bounds=0.4, n=1, m=1)
-    ref = np.full((42, 3, 1), 3.0)  # far beyond what |u| <= 0.4 can reach
-    traj = iddc.simulate(plant, MPC(plant, horizon=5), ref, 40)
+    plant = _uncoupled_plant(0.0, 0.5, 0.2, 0.0, bounds=0.4)  # 0.5 tanh(y) + 0.2 u
+    ref = np.full((STEPS + 2, 3, 1), 3.0)  # far beyond what |u| <= 0.4 can reach
+    traj = iddc.simulate(plant, MPC(plant, horizon=5), ref, STEPS)
     U = np.asarray(traj.U)
     assert np.all(U <= 0.4) and np.all(U >= -0.4)
     assert np.all(np.asarray(traj.diagnostics["saturated"])[5:])  # pushed onto the bound
@@ -163,11 +180,11 @@ def test_inputs_never_leave_the_box_for_an_unreachable_reference() -> None:
 @pytest.mark.parametrize("solver", ["gauss-newton", "rti"])
 def test_a_constant_model_bias_leaves_no_steady_offset(solver: str) -> None:
     plant = _simple_plant()
-    model = _ring_plant(lambda y, phi, u: 0.5 * y + u + 0.1, n=1, m=1, bounds=1.0,
-                        check=False)  # fmt: skip
-    ref = np.full((62, 3, 1), 0.3)
-    on = iddc.simulate(plant, MPC(model, horizon=5, solver=solver), ref, 60)
-    off = iddc.simulate(plant, MPC(model, horizon=5, disturbance=False, solver=solver), ref, 60)
+    model = _uncoupled_plant(0.5, 0.0, 1.0, 0.1, check=False)  # 0.5 y + u + 0.1
+    ref = np.full((STEPS + 2, 3, 1), 0.3)
+    on = iddc.simulate(plant, MPC(model, horizon=5, solver=solver), ref, STEPS)
+    off = iddc.simulate(plant, MPC(model, horizon=5, disturbance=False, solver=solver), ref,
+                        STEPS)  # fmt: skip
     assert np.max(np.abs(np.asarray(on.error)[-10:])) < 1e-6
     assert np.min(np.abs(np.asarray(off.error)[-10:])) > 0.05  # the model's bias, uncorrected
     bias = np.asarray(on.diagnostics["bias_norm"])[-1]
@@ -175,11 +192,10 @@ def test_a_constant_model_bias_leaves_no_steady_offset(solver: str) -> None:
 
 
 def test_horizon_one_without_penalties_is_the_one_step_inverse() -> None:
-    plant = _ring_plant(lambda y, phi, u: 0.6 * jnp.tanh(y) + 0.2 * phi[:, 0] + u + 0.1 * u**3,
-                        n=1, m=1, bounds=1.0)  # fmt: skip
-    ref = iddc.reference.sine(60, 3, 1, amplitude=0.4, period=20.0, phase_step=0.5)
-    mpc = iddc.simulate(plant, MPC(plant, horizon=1, r_du=0.0, disturbance=False), ref, 60)
-    one = iddc.simulate(plant, OneStepInverse(plant), ref, 60)
+    plant = _ring_plant(_tanh_cubic, n=1, m=1, bounds=1.0)
+    ref = iddc.reference.sine(STEPS, 3, 1, amplitude=0.4, period=20.0, phase_step=0.5)
+    mpc = iddc.simulate(plant, MPC(plant, horizon=1, r_du=0.0, disturbance=False), ref, STEPS)
+    one = iddc.simulate(plant, OneStepInverse(plant), ref, STEPS)
     np.testing.assert_allclose(np.asarray(mpc.U), np.asarray(one.U), atol=1e-6)  # float32
     assert mpc.metrics()["overall"]["steady_rmse"] < 1e-6  # the exact model: dead-beat
 
@@ -188,17 +204,14 @@ def test_horizon_one_with_a_bias_filter_is_the_residual_compensated_inverse() ->
     """A constant model error is a residual the bias filter takes as it is (gain 1), so
     the plan predicts with the residual low-passed by ``bias_filter``: the one-step
     inverse with ``compensation="residual"`` and that ``residual_filter``."""
-
-    def f(y, phi, u):
-        return 0.6 * jnp.tanh(y) + 0.2 * phi[:, 0] + u + 0.1 * u**3
-
+    f = _tanh_cubic
     plant = _ring_plant(f, n=1, m=1, bounds=1.0)
     model = _ring_plant(lambda y, phi, u: f(y, phi, u) + 0.05, n=1, m=1, bounds=1.0,
                         check=False)  # fmt: skip
-    ref = iddc.reference.sine(60, 3, 1, amplitude=0.4, period=20.0, phase_step=0.5)
-    mpc = iddc.simulate(plant, MPC(model, horizon=1, r_du=0.0, bias_filter=0.5), ref, 60)
+    ref = iddc.reference.sine(STEPS, 3, 1, amplitude=0.4, period=20.0, phase_step=0.5)
+    mpc = iddc.simulate(plant, MPC(model, horizon=1, r_du=0.0, bias_filter=0.5), ref, STEPS)
     one = iddc.simulate(
-        plant, OneStepInverse(model, compensation="residual", residual_filter=0.5), ref, 60
+        plant, OneStepInverse(model, compensation="residual", residual_filter=0.5), ref, STEPS
     )
     assert np.all(np.asarray(mpc.diagnostics["kalman_gain"]) == 1.0)  # the premise
     np.testing.assert_allclose(np.asarray(mpc.U), np.asarray(one.U), atol=1e-5)
@@ -230,11 +243,11 @@ def test_jacobi_exchange_predicts_the_coupled_neighbours() -> None:
 
 def test_hyper_parameter_values_share_one_program() -> None:
     plant = _simple_plant()
-    ref = np.full((22, 3, 1), 0.3)
-    iddc.simulate(plant, MPC(plant, horizon=3), ref, 20)
+    ref = np.full((STEPS + 2, 3, 1), 0.3)  # (the bias test's loop: its programs, if it ran)
+    iddc.simulate(plant, MPC(plant, horizon=5), ref, STEPS)
     with new_programs() as count:
-        iddc.simulate(plant, MPC(plant, horizon=3, q=2.0, r_du=0.5, r_u=0.1, terminal=4.0,
-                                 memory=20.0), ref, 20)  # fmt: skip
+        iddc.simulate(plant, MPC(plant, horizon=5, q=2.0, r_du=0.5, r_u=0.1, terminal=4.0,
+                                 memory=20.0), ref, STEPS)  # fmt: skip
     assert count["n"] == 0
 
 
