@@ -22,15 +22,20 @@ REPO = Path(__file__).resolve().parents[1]
 runner = CliRunner()
 PNG = b"\x89PNG\r\n\x1a\n"
 
+# The default run's horizon and network (its closed loops are compiled already: the
+# JAX cache it wrote, conftest.py) on a short, quickly fitted record; PNG figures only:
+# every rerun below redraws them, and SVG output (half of the drawing time) is checked
+# on the default run (test_figures_are_valid_pngs_and_svgs)
 SMALL = """
 name: small
-steps: 40
+steps: 200
 data: {steps: 600}
-model: {epochs: 20, hidden: [16]}
+model: {epochs: 20, hidden: [64, 64]}
 controllers:
   - {kind: iddottc, label: paper}
   - {kind: feedforward}
   - {kind: oracle}
+figures: [png]
 """
 
 
@@ -130,8 +135,10 @@ def test_rerun_reuses_every_stage_and_a_change_redoes_only_what_depends_on_it(
     third = run_pipeline(changed, base, out)
     assert "control:paper" in third.redone and "monitor:paper" in third.redone
     assert {"data", "model", "control:feedforward", "control:oracle"} <= set(third.reused)
-    more_data, _ = load_config(cfg, overrides=["data.steps=700"])
-    fourth = run_pipeline(more_data, base, out)
+    # another data set of the same size (another excitation amplitude): what depends on
+    # it is redone (the model fit with the compiled training epoch of the first fit)
+    other_data, _ = load_config(cfg, overrides=["data.amplitude=0.8"])
+    fourth = run_pipeline(other_data, base, out)
     assert {"data", "model", "control:paper", "control:feedforward"} <= set(fourth.redone)
     assert "control:oracle" in fourth.reused  # the oracle does not use the model
 
@@ -229,9 +236,9 @@ def test_show_plot_and_fit_on_a_small_run(tmp_path, small_run):
     res = runner.invoke(app, ["plot", str(out)])
     assert res.exit_code == 0, res.output
     assert (out / "figures" / "outputs.png").read_bytes()[:8] == PNG
-    res = runner.invoke(
+    res = runner.invoke(  # SMALL's training: the compiled epoch of its fit is reused
         app, ["fit", str(out / "dataset.npz"), "--npz", "--out", str(tmp_path / "m"),
-              "--epochs", "5", "--hidden", "8", "--quiet", "--json"],
+              "--epochs", "20", "--hidden", "64,64", "--quiet", "--json"],
     )  # fmt: skip
     assert res.exit_code == 0, res.output
     assert (tmp_path / "m" / "model.npz").is_file()

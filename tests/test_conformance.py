@@ -89,9 +89,11 @@ def test_init_and_step_jit_compile(suite: dict[str, Any], kind: str) -> None:
     plant = suite["plant"]
     ref = jnp.asarray(suite["ref"], jnp.float32)
     y = jnp.full((plant.n_agents, plant.n), 0.1, jnp.float32)
-    state = jax.jit(lambda r, y0: ctrl.init(r, y0))(ref, y)
+    # jitted with the controller's arrays traced too (not baked in as constants), as
+    # the closed loop runs them; the tests below reuse these compiled programs
+    state = eqx.filter_jit(ctrl.init)(ref, y)
     assert isinstance(state, tuple) and hasattr(state, "_fields")  # a NamedTuple
-    u, new_state = jax.jit(lambda s, o: ctrl.step(s, o))(state, observation(0, y))
+    u, new_state = eqx.filter_jit(ctrl.step)(state, observation(0, y))
     assert u.shape == (plant.n_agents, ctrl.n_inputs) == (4, plant.m)
     assert u.dtype == jnp.float32
     assert jax.tree_util.tree_structure(new_state) == jax.tree_util.tree_structure(state)
@@ -135,7 +137,8 @@ def test_inputs_stay_inside_the_input_box(suite: dict[str, Any], kind: str, scal
 def test_diagnostics_have_one_row_per_agent_and_step(suite: dict[str, Any], kind: str) -> None:
     plant, ref = suite["plant"], suite["ref"]
     ctrl = build(kind, suite)
-    state = ctrl.init(jnp.asarray(ref, jnp.float32), jnp.zeros((4, 1), jnp.float32))
+    init = eqx.filter_jit(ctrl.init)  # the programs test_init_and_step_jit_compile compiled
+    state = init(jnp.asarray(ref, jnp.float32), jnp.zeros((4, 1), jnp.float32))
     _, state = eqx.filter_jit(ctrl.step)(state, observation(0, jnp.zeros((4, 1), jnp.float32)))
     diag = ctrl.diagnostics(state)
     assert isinstance(diag, dict) and "saturated" in diag, kind
@@ -178,7 +181,7 @@ def test_a_saved_and_restored_state_continues_the_loop_bitwise(
     step = eqx.filter_jit(ctrl.step)
     plant_step = eqx.filter_jit(plant.step)
     y = jnp.zeros((4, 1), jnp.float32)
-    state = ctrl.init(ref, y)
+    state = eqx.filter_jit(ctrl.init)(ref, y)
 
     def run(state: Any, y: jax.Array, ks: range) -> tuple[list[np.ndarray], Any, jax.Array]:
         inputs = []

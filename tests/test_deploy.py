@@ -212,8 +212,11 @@ def test_global_norm_is_refused():
 # -------------------------------------------------------------- deployments
 @pytest.fixture(scope="module")
 def deploy_env(tmp_path_factory):
-    """One folder (data and model fitted once) for the deployments; the agents share
-    the run's JAX cache (conftest.py)."""
+    """One folder for the deployments. Every deployment below runs the same config but
+    for its ``deploy:`` section (same ``STEPS``), so the data, the model, the
+    single-process run and its figures are computed once (the later deployments reuse
+    those stages) and the agents' programs (their shapes follow ``steps``) are compiled
+    once: later agents load them from the run's JAX cache (conftest.py)."""
     root = tmp_path_factory.mktemp("deploy")
     mp = pytest.MonkeyPatch()
     mp.setenv("JAX_PLATFORMS", "cpu")
@@ -235,8 +238,13 @@ def hard_timeout():
     signal.signal(signal.SIGALRM, old)
 
 
+#: the length of every deployment here: one length, so that they share the run
+#: folder's stages and the compiled programs (deploy_env)
+STEPS = 40
+
+
 def _config(root: Path, steps: int, timeout: float) -> Path:
-    path = root / f"dep-{steps}.yaml"
+    path = root / f"dep-{steps}-{timeout:g}.yaml"
     path.write_text(textwrap.dedent(CONFIG.format(steps=steps, timeout=timeout)))
     return path
 
@@ -245,7 +253,7 @@ def test_four_agent_processes_reproduce_the_single_process_run(deploy_env, hard_
     hard_timeout(400)
     from iddc.deploy import deploy
 
-    cfg = _config(deploy_env, 40, 5.0)
+    cfg = _config(deploy_env, STEPS, 5.0)
     res = deploy(cfg, out=deploy_env / "run")
     s = res.summary
     assert s["agents"] == 4 and s["status"] == "SUCCESS", s["message"]
@@ -275,7 +283,7 @@ def test_external_numpy_plant_reproduces_the_single_process_run(deploy_env, hard
     from iddc.deploy import deploy
 
     port = msg.free_port()
-    cfg = _config(deploy_env, 30, 5.0)
+    cfg = _config(deploy_env, STEPS, 5.0)
     log = deploy_env / "external_plant.log"
     with open(log, "wb") as fh:
         plant = subprocess.Popen(
@@ -284,7 +292,7 @@ def test_external_numpy_plant_reproduces_the_single_process_run(deploy_env, hard
             stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
         )  # fmt: skip
     try:
-        res = deploy(cfg, out=deploy_env / "external",
+        res = deploy(cfg, out=deploy_env / "run",
                      overrides=[f"deploy.port={port}", "deploy.external_plant=true"])  # fmt: skip
         assert plant.wait(timeout=30) == 0, log.read_text()
     finally:
@@ -303,7 +311,7 @@ def test_drops_and_a_killed_agent_keep_tracking_bounded(deploy_env, hard_timeout
     hard_timeout(500)
     from iddc.deploy import deploy
 
-    cfg = _config(deploy_env, 80, 0.25)
+    cfg = _config(deploy_env, STEPS, 0.25)
     res = deploy(cfg, out=deploy_env / "run",
                  overrides=["deploy.drop=0.1", 'deploy.kill=["2@15"]'])  # fmt: skip
     s, traj = res.summary, res.trajectory

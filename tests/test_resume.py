@@ -1,6 +1,8 @@
 """Resumability: ``iddc run`` killed (SIGTERM, SIGKILL) inside different stages.
 
-One folder is run to completion without interruption. A second folder is started six
+One folder is run to completion without interruption (first, so that the killed runs
+load its compiled programs from the JAX cache instead of compiling them a second
+time beside it). A second folder is started six
 times and killed each time once ``stages.json`` records a further stage (so the kill
 lands in the stage after it), alternating SIGTERM and SIGKILL; a seventh start runs to
 the end. After every kill, each file a completed stage recorded exists, opens, and has
@@ -29,6 +31,7 @@ name: small
 steps: 40
 data: {steps: 600}
 model: {epochs: 20, hidden: [16]}
+figures: [png]
 controllers:
   - {kind: iddottc, label: paper}
   - {kind: feedforward}
@@ -124,32 +127,25 @@ def test_killed_runs_resume_and_end_with_the_uninterrupted_metrics(
     cfg = tmp_path / "small.yaml"
     cfg.write_text(SMALL)
     whole = tmp_path / "whole"
-    # the uninterrupted run, in its own process, runs beside the killed ones (it shares
-    # nothing with them but the compilation cache); it is waited for before comparing
-    whole_err = tmp_path / "whole.stderr"
-    with whole_err.open("wb") as err:
-        whole_proc = subprocess.Popen(_command(cfg, whole, "--quiet"), env=_env(cache),
-                                      stdout=subprocess.DEVNULL, stderr=err)  # fmt: skip
-    try:
-        out = tmp_path / "killed"
-        log = []
-        for after, sig in KILLS:
-            stamps = _check_folder(out) if out.exists() else {}
-            rc = _run_and_kill(cfg, out, cache, after, sig)
-            assert rc == -sig, (after, sig, rc)  # killed by the signal, not finished
-            done = list(_stages(out))
-            log.append((after, signal.Signals(sig).name, done))
-            assert after is None or after in done
-            assert "report" not in done
-            new = _check_folder(out)
-            for rel, stamp in stamps.items():  # the rerun reused every completed stage
-                assert new.get(rel) == stamp, (after, rel)
-        whole_proc.wait(timeout=600)
-    finally:
-        if whole_proc.poll() is None:  # pragma: no cover - a failed kill step or a hang
-            whole_proc.kill()
-            whole_proc.wait()
-    assert whole_proc.returncode == 0, whole_err.read_text()[-3000:]
+    # the uninterrupted run, in its own process, first: it shares nothing with the
+    # killed runs but the compilation cache (which it fills for them)
+    whole_proc = subprocess.run(_command(cfg, whole, "--quiet"), env=_env(cache),
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                text=True, timeout=1200)  # fmt: skip
+    assert whole_proc.returncode == 0, whole_proc.stderr[-3000:]
+    out = tmp_path / "killed"
+    log = []
+    for after, sig in KILLS:
+        stamps = _check_folder(out) if out.exists() else {}
+        rc = _run_and_kill(cfg, out, cache, after, sig)
+        assert rc == -sig, (after, sig, rc)  # killed by the signal, not finished
+        done = list(_stages(out))
+        log.append((after, signal.Signals(sig).name, done))
+        assert after is None or after in done
+        assert "report" not in done
+        new = _check_folder(out)
+        for rel, stamp in stamps.items():  # the rerun reused every completed stage
+            assert new.get(rel) == stamp, (after, rel)
 
     stamps = _check_folder(out)
     proc = subprocess.run(_command(cfg, out, "--json"), env=_env(cache), capture_output=True,
@@ -181,7 +177,8 @@ def test_a_damaged_stage_file_is_redone_not_read(tmp_path: Path, cache: Path) ->
     from iddc.runs import run_pipeline
 
     cfg_path = tmp_path / "small.yaml"
-    cfg_path.write_text(SMALL.replace("controllers:\n  - {kind: iddottc, label: paper}\n"
+    cfg_path.write_text(SMALL.replace("figures: [png]\n", "")
+                        .replace("controllers:\n  - {kind: iddottc, label: paper}\n"
                                       "  - {kind: feedforward}\n", "controllers:\n")
                         + "figures: []\n")  # fmt: skip
     cfg, base = load_config(cfg_path)
