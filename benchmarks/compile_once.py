@@ -87,6 +87,12 @@ def part_small(steps: int, repeats: int) -> dict[str, Any]:
     for name, fn in cases.items():
         s, n = _timed(fn, counts)
         rows.append({"case": name, "s": s, "lowerings": n, "x_warm": s / warm})
+    # another horizon of the same 64-step bucket (the reference is padded to whole
+    # chunks): 20 steps fewer, the same programs
+    short = steps - 20
+    s, n = _timed(lambda: iddc.simulate(plant, ctrl, ref[: short + 2], short), counts)
+    rows.append({"case": f"new horizon ({short} steps)", "s": s, "lowerings": n,
+                 "x_warm": s / (warm * short / steps), "steps": short})  # fmt: skip
     _timed(lambda: run(plant, iddc.MFAC(plant)), counts)
     s, n = _timed(lambda: run(plant, iddc.MFAC(plant, rho=1.0, lam=0.3)), counts)
     rows.append({"case": "MFAC, new rho and lam", "s": s, "lowerings": n})
@@ -96,7 +102,7 @@ def part_small(steps: int, repeats: int) -> dict[str, Any]:
     )
     rows.append({"case": "warm, Python loop (baseline)", "s": loop, "lowerings": 0})
     for r in rows:
-        r["ms_per_step"] = 1e3 * r["s"] / steps
+        r["ms_per_step"] = 1e3 * r["s"] / r.get("steps", steps)
     return {"steps": steps, "rows": rows, "warm_speedup_vs_loop": loop / warm}
 
 

@@ -12,11 +12,13 @@ operations inside the scan:
   computed after each chunk on the host in float64 from the chunk's outputs (the
   same arithmetic as the Python loop, so both give the same trajectories bitwise).
 
-Every chunk has the same length (the last one is padded, its extra steps masked), so
-a run of any horizon compiles one program per (plant, controller) structure, and a
-progress bar and an early stop after divergence still work between chunks. The
-plant and the controller are pytrees: plants, models and controllers that differ only
-in array values share that program.
+Every chunk has the same length (the last one is padded, its extra steps masked), and
+the reference a controller keeps in its state is padded to whole chunks
+(:func:`padded_reference`), so the horizons of one 64-step bucket (T + 2 ≤ 64,
+≤ 128, …) compile one program per (plant, controller) structure, and a progress bar
+and an early stop after divergence still work between chunks. The plant and the
+controller are pytrees: plants, models and controllers that differ only in array
+values share that program.
 """
 
 from __future__ import annotations
@@ -53,7 +55,7 @@ __all__ = [
     "working_dtype",
 ]
 
-#: Steps per compiled chunk (a fixed length: one program for every horizon).
+#: Steps per compiled chunk (a fixed length), and the reference's padding unit.
 CHUNK = 64
 
 #: ``Carry.code`` values.
