@@ -42,13 +42,9 @@ def _folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def _fit(name: str, seed: int) -> iddc.Model:
     """The default fit of ``name`` on ``DATA_STEPS`` excitation steps, in 32-bit mode."""
-    previous = bool(jax.config.read("jax_enable_x64"))
-    jax.config.update("jax_enable_x64", False)
-    try:
+    with jax.enable_x64(False):
         plant = benchmarks.make(name)
         return iddc.fit(iddc.excite(plant, DATA_STEPS, seed=seed), seed=seed, quiet=True)
-    finally:
-        jax.config.update("jax_enable_x64", previous)
 
 
 @functools.cache  # one load per process and (plant, seed)

@@ -99,9 +99,8 @@ def padded_reference(reference: jax.Array) -> jax.Array:
     extra = padded_rows(rows) - rows
     if extra == 0:
         return jnp.asarray(reference)
-    if isinstance(reference, jax.core.Tracer):  # inside a caller's jit
-        return jnp.concatenate([reference, jnp.repeat(reference[-1:], extra, axis=0)])
-    # on the host: a transfer, not small compiled programs of their own per horizon
+    # on the host (the loops call it eagerly): a transfer, not small compiled programs
+    # of their own per horizon
     host = np.asarray(reference)
     pad = np.broadcast_to(host[-1:], (extra, *host.shape[1:]))
     return jnp.asarray(np.concatenate([host, pad]))
