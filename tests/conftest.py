@@ -30,6 +30,8 @@ import pytest
 
 import iddc  # imported in 32-bit mode, whichever test module comes first
 
+iddc.prefer_fast_compilation()  # as the command line does (before JAX's backend starts)
+
 _FLOAT64_MODULE = re.compile(r"^pytestmark\s*=.*\bmark\.float64\b", re.MULTILINE)
 
 

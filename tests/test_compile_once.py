@@ -3,13 +3,18 @@
 Models, plants and controllers that differ only in array values (another fit,
 another plant instance or noise level, other hyper-parameter values) must share
 compiled code; the compiled rollout must give the Python loop's trajectories bitwise
-(CPU; float32, and float64 where a case asks for it), including every way a run can
-stop early.
+(CPU, XLA's default code generator; float32, and float64 where a case asks for it),
+including every way a run can stop early.
 """
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+import tempfile
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import jax
@@ -21,6 +26,7 @@ from test_faults import Probe, reference, ring3, unstable
 
 import iddc
 from iddc import Status, benchmarks
+from iddc._runtime import FAST_COMPILE_FLAG
 from iddc.testing import changed_plant
 
 
@@ -140,15 +146,55 @@ def _float64_model() -> Any:
 _RUNS: dict[str, tuple[Any, Any]] = {}
 
 
+def _run_case(case: str) -> tuple[Any, Any]:
+    with jax.enable_x64(True):
+        plant, ctrl, ref, steps, kw = _CASES[case]()
+        fast = iddc.simulate(plant, ctrl, ref, steps, compiled=True, **kw)
+        slow = iddc.simulate(plant, ctrl, ref, steps, compiled=False, **kw)
+    return fast, slow
+
+
+def save_runs(folder: str) -> None:
+    """Every case by both loops into ``folder`` (the child process below)."""
+    for i, case in enumerate(_CASES):
+        for run, name in zip(_run_case(case), ("compiled", "python"), strict=True):
+            run.save(Path(folder) / f"{i}-{name}.npz")
+
+
+def _fast_compile_flag() -> bool:
+    return FAST_COMPILE_FLAG in os.environ.get("XLA_FLAGS", "").split()
+
+
 def _compiled_and_python(case: str) -> tuple[Any, Any]:
-    """The case run by the compiled loop and by the Python loop (each case once per
-    module: the bitwise test and the early-stop test below read the same runs)."""
+    """The case run by the compiled loop and by the Python loop, with XLA's default
+    CPU code generator (each case once per module: the bitwise test and the
+    early-stop test below read the same runs).
+
+    Bitwise equality needs XLA to compile the controller's and the plant's operations
+    alike inside the scan and alone. Its default code generator does; the element-wise
+    emitter that ``iddc.prefer_fast_compilation`` selects (the suite's setting, as the
+    command line's) fuses some reductions differently in the two programs (1e-14 apart
+    in float64: ``test_..._to_rounding`` below). So where that flag is on, every case
+    runs once in a child process with XLA's default."""
+    if not _RUNS and _fast_compile_flag():
+        with tempfile.TemporaryDirectory() as tmp:
+            env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+            code = ("import sys; sys.path.insert(0, sys.argv[1]); import iddc; "
+                    "iddc.use_compilation_cache(); import test_compile_once as t; "
+                    "t.save_runs(sys.argv[2])")  # fmt: skip
+            out = subprocess.run(
+                [sys.executable, "-c", code, str(Path(__file__).parent), tmp],
+                env={**env, "IDDC_XLA_FLAGS": "off"}, capture_output=True, text=True,
+                timeout=900,
+            )  # fmt: skip
+            assert out.returncode == 0, out.stderr[-3000:]
+            for i, name in enumerate(_CASES):
+                _RUNS[name] = tuple(
+                    iddc.Trajectory.load(Path(tmp) / f"{i}-{run}.npz")
+                    for run in ("compiled", "python")
+                )  # type: ignore[assignment]
     if case not in _RUNS:
-        with jax.enable_x64(True):
-            plant, ctrl, ref, steps, kw = _CASES[case]()
-            fast = iddc.simulate(plant, ctrl, ref, steps, compiled=True, **kw)
-            slow = iddc.simulate(plant, ctrl, ref, steps, compiled=False, **kw)
-        _RUNS[case] = fast, slow
+        _RUNS[case] = _run_case(case)
     return _RUNS[case]
 
 
@@ -163,6 +209,16 @@ def test_the_compiled_loop_equals_the_python_loop_bitwise(case: str) -> None:
     assert fast.diagnostics.keys() == slow.diagnostics.keys()
     for key in slow.diagnostics:
         np.testing.assert_array_equal(fast.diagnostics[key], slow.diagnostics[key], err_msg=key)
+
+
+def test_with_the_fast_compile_flag_the_loops_agree_to_rounding() -> None:
+    """In this process's own setting (the command line's), the case whose programs XLA's
+    element-wise emitter fuses differently: the same run to float64 rounding."""
+    fast, slow = _run_case("plus, plant change")
+    assert fast.status == slow.status == Status.SUCCESS
+    for name in ("Y", "Y_measured", "U"):
+        np.testing.assert_allclose(getattr(fast, name), getattr(slow, name), rtol=1e-11,
+                                   atol=1e-13, err_msg=name)  # fmt: skip
 
 
 def test_the_early_stops_are_the_documented_ones() -> None:

@@ -46,6 +46,7 @@ _EXPORTS: dict[str, str] = {
     "simulate": "iddc.simulation",
     "Loop": "iddc.loop",
     "use_compilation_cache": "iddc._runtime",
+    "prefer_fast_compilation": "iddc._runtime",
     "tune": "iddc.tuning",
     "TuneResult": "iddc.tuning",
     "Trajectory": "iddc.trajectory",
@@ -101,6 +102,7 @@ __all__ = [
     "excite",
     "fit",
     "make_controller",
+    "prefer_fast_compilation",
     "reference",
     "run_cell",
     "simulate",
@@ -140,6 +142,7 @@ if TYPE_CHECKING:  # pragma: no cover
         ShapeError,
         Status,
     )
+    from ._runtime import prefer_fast_compilation, use_compilation_cache
     from .control._base import Controller, Observation
     from .control._registry import make_controller
     from .control.baselines import MFAC, MPC, PID, FeedForward, OneStepInverse, Oracle

@@ -1,8 +1,9 @@
-"""Process-level set-up: JAX's persistent compilation cache.
+"""Process-level set-up: JAX's persistent compilation cache and XLA's CPU code
+generator.
 
-A process-wide JAX setting, so a library function never calls it on its own: the
-command line does, and a program that wants later processes to load what it compiled
-calls :func:`use_compilation_cache` once at its start.
+Both are process-wide settings, so a library function never changes them on its own:
+the command line does, and a program that wants the same calls
+:func:`use_compilation_cache` and :func:`prefer_fast_compilation` once at its start.
 """
 
 from __future__ import annotations
@@ -10,7 +11,15 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-__all__ = ["use_compilation_cache", "x64_enabled"]
+__all__ = ["FAST_COMPILE_FLAG", "prefer_fast_compilation", "use_compilation_cache", "x64_enabled"]
+
+#: The XLA flag :func:`prefer_fast_compilation` adds: XLA:CPU's element-wise kernel
+#: emitter instead of its newer MLIR fusion emitters.
+FAST_COMPILE_FLAG = "--xla_cpu_use_fusion_emitters=false"
+
+#: jaxlib (major, minor) releases whose XLA is known to have that flag (an unknown
+#: flag in ``XLA_FLAGS`` aborts the process, and XLA is retiring this one).
+_FLAG_VERIFIED = ((0, 10),)
 
 
 def use_compilation_cache(path: str | os.PathLike[str] | None = None) -> Path | None:
@@ -49,6 +58,54 @@ def use_compilation_cache(path: str | os.PathLike[str] | None = None) -> Path | 
     except (OSError, AttributeError):  # pragma: no cover - a read-only home
         return None
     return folder
+
+
+def prefer_fast_compilation() -> bool:
+    """Have XLA compile for the CPU with its element-wise kernel emitter.
+
+    On this project's 2-core machine (jaxlib 0.10.2) this cuts the compile time of
+    iddc's closed loops by about a quarter (the default ``iddc run``: 47–49 s →
+    38–40 s from a cold cache) and changes neither the trajectories nor the warm step
+    time (``benchmarks/compile_flags.py``). The command line, its agent and sweep
+    processes and the tests call it; call it at the start of your own program, before
+    JAX computes anything (XLA reads its flags when its backend starts).
+
+    It adds :data:`FAST_COMPILE_FLAG` to ``XLA_FLAGS`` only when all of these hold,
+    and otherwise changes nothing: ``IDDC_XLA_FLAGS`` is not ``off``; ``XLA_FLAGS``
+    does not already set ``xla_cpu_use_fusion_emitters`` (yours wins); the installed
+    jaxlib is a release known to have the flag; and JAX's backend has not started
+    yet. The environment variable is inherited by the processes this one starts.
+
+    Returns
+    -------
+    bool
+        Whether the flag is in ``XLA_FLAGS`` for a backend that starts after the call.
+
+    Examples
+    --------
+    >>> import iddc
+    >>> isinstance(iddc.prefer_fast_compilation(), bool)
+    True
+    """
+    flags = os.environ.get("XLA_FLAGS", "")
+    if os.environ.get("IDDC_XLA_FLAGS", "").strip().lower() == "off":
+        return False
+    if "xla_cpu_use_fusion_emitters" in flags:
+        return FAST_COMPILE_FLAG in flags.split()
+    try:
+        import jaxlib
+
+        release = tuple(int(p) for p in jaxlib.__version__.split(".")[:2])
+    except (ImportError, AttributeError, ValueError):  # pragma: no cover
+        return False
+    if release not in _FLAG_VERIFIED:
+        return False
+    from jax._src import xla_bridge
+
+    if xla_bridge.backends_are_initialized():
+        return False
+    os.environ["XLA_FLAGS"] = f"{flags} {FAST_COMPILE_FLAG}".strip()
+    return True
 
 
 def x64_enabled() -> bool:

@@ -455,6 +455,9 @@ app.command(short_help=_cli_scale.DEPLOY)(_cli_scale.deploy)
 
 def main() -> None:
     """Entry point of the ``iddc`` script."""
+    from ._runtime import prefer_fast_compilation
+
+    prefer_fast_compilation()  # before JAX starts; the processes iddc starts inherit it
     try:
         app()
     except KeyboardInterrupt:  # pragma: no cover

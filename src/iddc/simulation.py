@@ -228,7 +228,9 @@ def simulate(
         or step by step in Python. Default (None): compiled whenever the plant is a
         JAX function (its class keeps ``Plant.step``/``Plant.measure`` and its step
         makes no host callback) and there is no ``measurement_fault`` hook; both give
-        the same trajectories (bitwise on CPU in float64). ``True`` where that is not
+        the same trajectories (bitwise on CPU in float64 with XLA's default code
+        generator; to rounding, about 1e-14, with the one
+        :func:`iddc.prefer_fast_compilation` selects). ``True`` where that is not
         possible is a ParameterError.
 
     Returns

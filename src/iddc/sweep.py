@@ -338,8 +338,9 @@ def _worker_setup() -> None:
     if _WORKER_READY:
         return
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
-    from ._runtime import use_compilation_cache
+    from ._runtime import prefer_fast_compilation, use_compilation_cache
 
+    prefer_fast_compilation()
     use_compilation_cache()
     _WORKER_READY = True
 

@@ -244,8 +244,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("config", help="the deployment's config (deploy/config.yaml)")
     p.add_argument("--out", required=True, help="the run folder iddc deploy made")
     args = p.parse_args(argv)
-    from .._runtime import use_compilation_cache
+    from .._runtime import prefer_fast_compilation, use_compilation_cache
 
+    prefer_fast_compilation()
     use_compilation_cache()
     config, spec, base = load_deploy(args.config)
     folder = Path(args.out)
