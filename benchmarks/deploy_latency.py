@@ -2,9 +2,12 @@
 
     python benchmarks/deploy_latency.py                     # N = 10 agents at 100 Hz
     python benchmarks/deploy_latency.py --agents 10 --rate 100 --steps 300 --json lat.json
+    python benchmarks/deploy_latency.py --config examples/deploy.yaml --rate 50  # yours
 
 Runs ``iddc deploy`` on ``scalable_ring`` with N agents (a small model: the point is
-the communication and the per-step work, not the fit), at ``--rate`` Hz on
+the communication and the per-step work, not the fit), or the deployment of
+``--config`` (its ``deploy.rate`` and ``deploy.timeout`` set from ``--rate`` and
+``--timeout``, its ``steps`` from ``--steps`` when given), at ``--rate`` Hz on
 127.0.0.1, and prints the median and 99th percentile over every agent and step of:
 
 - message latency: one-way, from a neighbour's send to this agent's receive;
@@ -48,7 +51,9 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--agents", type=int, default=10)
     p.add_argument("--rate", type=float, default=100.0)
-    p.add_argument("--steps", type=int, default=300)
+    p.add_argument("--steps", type=int, default=None, help="default: 300 (--config: its own)")
+    p.add_argument("--config", type=Path, default=None,
+                   help="deploy this config instead of scalable_ring with --agents")  # fmt: skip
     p.add_argument("--timeout", type=float, default=0.5, help="neighbour timeout (s)")
     p.add_argument("--json", type=Path, default=None, help="write the figures here")
     p.add_argument("--out", type=Path, default=None, help="run folder (default: a temp dir)")
@@ -59,18 +64,28 @@ def main(argv: list[str] | None = None) -> int:
 
     use_compilation_cache()
     work = Path(tempfile.mkdtemp(prefix="iddc-latency-"))
-    cfg = work / "latency.yaml"
-    cfg.write_text(textwrap.dedent(CONFIG.format(steps=args.steps, agents=args.agents,
-                                                 rate=args.rate, timeout=args.timeout)))
+    overrides: list[str] = []
+    if args.config is None:
+        cfg = work / "latency.yaml"
+        cfg.write_text(textwrap.dedent(CONFIG.format(
+            steps=300 if args.steps is None else args.steps, agents=args.agents,
+            rate=args.rate, timeout=args.timeout,
+        )))  # fmt: skip
+    else:
+        cfg = args.config
+        overrides = [f"deploy.rate={args.rate}", f"deploy.timeout={args.timeout}"]
+        overrides += [] if args.steps is None else [f"steps={args.steps}"]
     load0 = os.getloadavg()[0]
-    res = deploy(cfg, out=args.out or work / "run", log=lambda m: print(f"  {m}", flush=True))
+    res = deploy(cfg, out=args.out or work / "run", overrides=overrides,
+                 log=lambda m: print(f"  {m}", flush=True))  # fmt: skip
     s = res.summary
+    agents = s["agents"]
     t = s["timing"]
     rows = [("message latency (one-way)", t["message_latency"]),
             ("neighbour wait per step", t["neighbour_wait"]),
             ("compute per step", t["compute"]), ("step (measure..apply)", t["step"]),
             ("period between steps", t["period"])]  # fmt: skip
-    print(f"\n{args.agents} agents at {args.rate:g} Hz, {s['steps']} steps, status "
+    print(f"\n{agents} agents at {args.rate:g} Hz, {s['steps']} steps, status "
           f"{s['status']}; load average {load0:.1f} before, {os.getloadavg()[0]:.1f} after "
           f"({os.cpu_count()} cores)")
     print(f"{'':28s} {'median':>10s} {'p99':>10s} {'samples':>8s}")
@@ -82,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"steps started late (> half a period): {'—' if late is None else f'{100 * late:.1f} %'}"
           f"; neighbour values held: {s['held_neighbour_values']}; max |ΔY| vs single process: "
           f"{s['max_abs_deviation_y']:.3g}")
-    result = {"agents": args.agents, "rate_hz": args.rate, "steps": s["steps"],
+    result = {"agents": agents, "rate_hz": args.rate, "steps": s["steps"],
               "status": s["status"], "timing": t, "load_average": [load0, os.getloadavg()[0]],
               "cpu_count": os.cpu_count(), "held_neighbour_values": s["held_neighbour_values"],
               "run": str(res.path)}  # fmt: skip

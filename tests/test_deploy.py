@@ -334,19 +334,24 @@ def test_drops_and_a_killed_agent_keep_tracking_bounded(deploy_env, hard_timeout
 
 
 def test_latency_benchmark_prints_median_and_p99(tmp_path, deploy_env):
-    """The benchmark script runs and prints its table, at a small size (3 agents, 20
-    steps: the point is the script and its figures, not the numbers)."""
+    """The benchmark script runs and prints its table, on the deployments' own config
+    at 100 Hz (``--config``: the point is the script and its figures, not the numbers;
+    the run folder's stages and the agents' programs are the deployments' above)."""
     out = tmp_path / "lat.json"
     proc = subprocess.run(
-        [sys.executable, str(REPO / "benchmarks" / "deploy_latency.py"), "--agents", "3",
-         "--rate", "100", "--steps", "20", "--json", str(out), "--out", str(tmp_path / "run")],
+        [sys.executable, str(REPO / "benchmarks" / "deploy_latency.py"), "--config",
+         str(_config(deploy_env, STEPS, 5.0)), "--rate", "100", "--json", str(out),
+         "--out", str(deploy_env / "run")],
         capture_output=True, text=True, timeout=480,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
     assert "median" in proc.stdout and "p99" in proc.stdout
+    assert "4 agents at 100 Hz, 40 steps, status SUCCESS" in proc.stdout, proc.stdout[-2000:]
     data = json.loads(out.read_text())
-    assert data["agents"] == 3 and data["rate_hz"] == 100
+    assert data["agents"] == 4 and data["rate_hz"] == 100 and data["steps"] == STEPS
     assert data["timing"]["message_latency"]["median_ms"] > 0
+    # the agents ran at the benchmark's rate, not the config's lockstep
+    assert data["timing"]["rate_hz"] == 100.0 and data["timing"]["late_fraction"] is not None
 
 
 def test_cli_refuses_what_cannot_be_deployed(tmp_path):
