@@ -57,6 +57,26 @@ class _x64:
         jax.config.update("jax_enable_x64", self.previous)
 
 
+#: Test modules by their measured cost on 2 cores (2026-12-22), the dearest first. The
+#: two xdist workers take whole modules (``--dist loadfile``) in this order
+#: (``--no-loadscope-reorder``; xdist's own order is by number of tests, which put the
+#: few long deployment and resume tests last, one worker running them alone at the
+#: end); the other modules follow in collection order.
+_DEAREST_FIRST = (
+    "test_deploy.py", "test_cli.py", "test_iddottc.py", "test_lag_control.py",
+    "test_beyond_paper.py", "test_naive_equivalence.py", "test_closed_loop.py",
+    "test_fuzz.py", "test_compile_once.py", "test_resume.py", "test_single_agent.py",
+    "test_sweep.py", "test_estimator.py", "test_determinism.py", "test_baselines.py",
+    "test_mpc.py",
+)  # fmt: skip
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """The dearest modules first (a stable sort: each module's tests keep their order)."""
+    rank = {name: i for i, name in enumerate(_DEAREST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+
+
 @pytest.hookimpl(wrapper=True)
 def pytest_make_collect_report(collector: pytest.Collector) -> Iterator[None]:
     """Import a float64 module in 64-bit mode (collecting a module imports it)."""
