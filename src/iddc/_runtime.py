@@ -9,6 +9,7 @@ the command line does, and a program that wants the same calls
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 __all__ = ["FAST_COMPILE_FLAG", "prefer_fast_compilation", "use_compilation_cache", "x64_enabled"]
@@ -100,10 +101,11 @@ def prefer_fast_compilation() -> bool:
         return False
     if release not in _FLAG_VERIFIED:
         return False
-    from jax._src import xla_bridge
+    if "jax" in sys.modules:  # (not importing JAX here: the command line starts fast)
+        from jax._src import xla_bridge
 
-    if xla_bridge.backends_are_initialized():
-        return False
+        if xla_bridge.backends_are_initialized():
+            return False
     os.environ["XLA_FLAGS"] = f"{flags} {FAST_COMPILE_FLAG}".strip()
     return True
 
