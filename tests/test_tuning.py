@@ -32,6 +32,41 @@ def test_tuned_mfac_beats_its_defaults_and_the_search_is_reproducible(ring):
     assert tuned.metrics()["overall"]["steady_rmse"] < default.metrics()["overall"]["steady_rmse"]
 
 
+def test_the_trials_do_not_depend_on_the_threads_that_run_them(ring):
+    plant, ref = ring
+    one = iddc.tune("pid", plant, ref, trials=7, workers=1)
+    two = iddc.tune("pid", plant, ref, trials=7, workers=2)
+    assert one.trials == two.trials and one.best == two.best  # options and scores, in order
+    assert len({score for _, score in two.trials}) == 7  # seven different closed loops
+
+
+def test_a_stateful_host_plant_is_never_stepped_from_two_threads():
+    """A black-box plant (a device, a simulator with state) gets its trials one after
+    the other, whatever ``workers`` says: no two steps ever overlap."""
+    import threading
+    import time
+
+    import numpy as np
+
+    inside, overlaps = [0], []
+    lock = threading.Lock()
+
+    def step(Y, U):
+        with lock:
+            inside[0] += 1
+            overlaps.append(inside[0])
+        time.sleep(2e-4)  # long enough for another thread to come in, were there one
+        with lock:
+            inside[0] -= 1
+        return 0.5 * np.tanh(Y) + 0.8 * U
+
+    plant = iddc.Plant.from_numpy(iddc.Graph.ring(3), 1, 1, step, u_bounds=(-1, 1))
+    ref = np.full((32, 3, 1), 0.2)
+    res = iddc.tune("pid", plant, ref, trials=4, workers=2)
+    assert len(res.trials) == 4 and len(overlaps) >= 4 * 30
+    assert max(overlaps) == 1
+
+
 def test_fixed_options_stay_and_the_result_is_json_ready(ring):
     plant, ref = ring
     res = iddc.tune("pid", plant, ref, trials=6, base={"kd": 0.0}, fixed={"kd"})
@@ -45,6 +80,7 @@ def test_fixed_options_stay_and_the_result_is_json_ready(ring):
     [
         (("lqr",), {}, "cannot tune controller kind 'lqr'"),
         (("mfac",), {"trials": 0}, "trials must be an integer >= 1"),
+        (("mfac",), {"workers": 0}, "workers must be an integer >= 1"),
         (("one_step",), {}, "needs the learned model"),
     ],
 )

@@ -11,7 +11,11 @@ so that no evaluation run is the run the parameters were chosen on.
 
 Every trial of one kind shares one compiled program (the hyper-parameters are
 array leaves), so a trial costs one warm closed loop: tens of milliseconds for the
-small suite plants.
+small suite plants. The defaults run first (they compile that program), then the
+other trials on ``workers`` threads: JAX runs a compiled loop without holding
+Python's lock, so two threads on two cores took 24 MPC trials in 10.0–11.8 s against
+17.6–18.3 s one after the other (``ring4_siso``, 200 steps, 2026-12-22), with the
+same scores: a trial's result does not depend on the threads.
 
 ==============  =============================================================
 kind            space (the defaults are always trial 0)
@@ -32,6 +36,7 @@ kind            space (the defaults are always trial 0)
 from __future__ import annotations
 
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -120,6 +125,7 @@ def tune(
     seed: int = TUNING_SEED,
     skip: int | None = None,
     fixed: Any = (),
+    workers: int | None = None,
 ) -> TuneResult:
     """Tune controller ``kind``'s hyper-parameters on ``plant`` and ``reference``.
 
@@ -138,6 +144,10 @@ def tune(
     skip : the steady window's start, as in :meth:`iddc.Trajectory.metrics`.
     fixed : names of parameters not to tune (set by the user: they stay as in
         ``base``).
+    workers : threads that run trials at once (default: 2, or 1 on a one-core
+        machine); the results do not depend on it. Trials on a plant that is not a
+        plain JAX function (a black-box or stateful plant: a device, a simulator with
+        state) always run one after the other.
 
     Returns
     -------
@@ -146,7 +156,8 @@ def tune(
     Raises
     ------
     ParameterError
-        an unknown kind, ``trials`` < 1, or a model-based kind without a model.
+        an unknown kind, ``trials`` < 1, ``workers`` < 1, or a model-based kind
+        without a model.
     """
     from .control._registry import KINDS, make_controller
     from .control._validation import Integer
@@ -155,6 +166,8 @@ def tune(
     if kind not in SPACES:
         raise ParameterError(f"cannot tune controller kind {kind!r}; tunable: {sorted(SPACES)}")
     trials = Integer(min=1).check("trials", trials)
+    workers = Integer(min=1).check("workers", min(2, os.cpu_count() or 1) if workers is None
+                                   else workers)  # fmt: skip
     if KINDS[kind].needs_model and model is None:
         raise ParameterError(f"tuning {kind!r} needs the learned model (model=...)")
     ref = np.asarray(reference, float)
@@ -179,15 +192,32 @@ def tune(
         val = traj.metrics(skip=skip)["overall"]["steady_rmse"]
         return float(val) if math.isfinite(val) else math.inf
 
-    results: list[tuple[dict[str, Any], float]] = []
-    default = score(dict(base))
-    results.append((dict(base), default))
-    for _ in range(trials - 1 if space else 0):
+    points = []
+    for _ in range(trials - 1 if space else 0):  # drawn in order: the same for any workers
         point = _sample(space, rng)
         if "c" in point:
             point["c"] = sign * point["c"]
-        options = {**base, **point}
-        results.append((options, score(options)))
+        points.append({**base, **point})
+    default = score(dict(base))  # alone: it compiles the program every trial runs
+    results: list[tuple[dict[str, Any], float]] = [(dict(base), default)]
+    from ._rollout import can_compile
+    from ._runtime import x64_enabled
+
+    x64 = x64_enabled()  # the caller's (thread-local) 64-bit mode, in every thread
+    pure = can_compile(plant, np.dtype(np.float64 if x64 else np.float32))
+    if workers == 1 or len(points) < 2 or not pure:
+        results += [(options, score(options)) for options in points]
+    else:
+        from concurrent.futures import ThreadPoolExecutor
+
+        def trial(options: dict[str, Any]) -> float:
+            import jax
+
+            with jax.enable_x64(x64):
+                return score(options)
+
+        with ThreadPoolExecutor(min(workers, len(points))) as pool:
+            results += list(zip(points, pool.map(trial, points), strict=True))
     best, best_score = min(results, key=lambda r: r[1])
     return TuneResult(kind=kind, best=best, score=best_score, default=default, seed=seed,
                       trials=results, seconds=time.perf_counter() - t0)  # fmt: skip
