@@ -239,4 +239,5 @@ if __name__ == "__main__":
     # like the iddc command: JAX's persistent compilation cache (off with
     # IDDC_JAX_CACHE=off), so that a later build loads the tutorials' programs
     iddc.use_compilation_cache()
+    iddc.prefer_fast_compilation()  # before the tutorial starts JAX, as the command line
     run_script(Path(sys.argv[1]), Path(sys.argv[2]))
