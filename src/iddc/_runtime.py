@@ -65,9 +65,12 @@ def prefer_fast_compilation() -> bool:
     """Have XLA compile for the CPU with its element-wise kernel emitter.
 
     On this project's 2-core machine (jaxlib 0.10.2) this cuts the compile time of
-    iddc's closed loops by about a quarter (the default ``iddc run``: 47–49 s →
-    38–40 s from a cold cache) and changes neither the trajectories nor the warm step
-    time (``benchmarks/compile_flags.py``). The command line, its agent and sweep
+    iddc's closed loops by 9–23 % and that of the default ``iddc run`` by 18 %
+    (47.7–50.9 s → 39.2–42.5 s from a cold cache), with the same metrics to every
+    printed digit and no measurable change in the warm step at N = 1,000
+    (``benchmarks/compile_flags.py``). Trajectories may differ at float rounding: the
+    compiled and the step-by-step loop agree to about 1e-14 in float64 under it,
+    bitwise under XLA's default code generator. The command line, its agent and sweep
     processes and the tests call it; call it at the start of your own program, before
     JAX computes anything (XLA reads its flags when its backend starts).
 
