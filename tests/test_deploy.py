@@ -201,6 +201,46 @@ def test_missing_neighbour_values_are_substituted_best_first(exact_loop):
     assert list(fresh.subst[[2, 3]]) == [3, 3] and fresh.view_y[3, 0] == 0.7
 
 
+def test_the_last_measurement_is_waited_for_when_the_plants_done_overtakes_it():
+    """Zenoh orders one key's messages, not two keys': the plant's "done" (steps = 7)
+    can arrive before its step-7 measurement. The agent waits for that measurement
+    (it ran step 7 in the plant), but not for one the plant never sent, nor forever."""
+    import threading
+    import time
+    from types import SimpleNamespace
+
+    from iddc.deploy.agent import _FINAL_GRACE, _Inbox
+
+    def sample(data: bytes):
+        return SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: data))
+
+    def measurement(k: int):
+        return sample(msg.encode(msg.MEASUREMENT, 0, k, [0.1], [0.0], sent=0.0))
+
+    inbox = _Inbox((), 0.0, np.random.default_rng(0))
+    inbox.on_measurement(measurement(6))
+    assert inbox.next_measurement(5, 1.0).step == 6
+    inbox.on_plant_done(sample(json.dumps({"steps": 7}).encode()))
+    assert not inbox.finished(6) and inbox.finished(7)
+    later = threading.Timer(0.2, inbox.on_measurement, args=(measurement(7),))
+    later.start()
+    t0 = time.perf_counter()
+    got = inbox.next_measurement(6, 5.0)  # before: None at once (the plant is done)
+    assert got is not None and got.step == 7 and time.perf_counter() - t0 < 2.0
+    later.join()
+    # a measurement that never comes: given up after the grace period, not the timeout
+    lost = _Inbox((), 0.0, np.random.default_rng(0))
+    lost.on_plant_done(sample(json.dumps({"steps": 3}).encode()))
+    t0 = time.perf_counter()
+    assert lost.next_measurement(2, 30.0) is None
+    assert _FINAL_GRACE <= time.perf_counter() - t0 < _FINAL_GRACE + 1.0
+    assert lost.finished(2)
+    # a "done" that does not say its steps: nothing more is waited for
+    bare = _Inbox((), 0.0, np.random.default_rng(0))
+    bare.on_plant_done(sample(b"garbage"))
+    assert bare.finished(0) and bare.next_measurement(0, 30.0) is None
+
+
 def test_global_norm_is_refused():
     from iddc.deploy._config import load_deploy
 

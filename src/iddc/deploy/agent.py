@@ -56,6 +56,7 @@ __all__ = ["RECEIVED", "SUBSTITUTIONS", "Agent", "run_agent"]
 RECEIVED = 0
 SUBSTITUTIONS = {1: "neighbour_prediction", 2: "model_prediction", 3: "last_value"}
 _PRUNE = 4  # keep messages of the last few steps only
+_FINAL_GRACE = 2.0  # s an agent waits for a last measurement the plant says it sent
 
 
 class _Inbox:
@@ -68,6 +69,8 @@ class _Inbox:
         self.newest = {j: -1 for j in neighbours}
         self.meas: dict[int, msg.Message] = {}
         self.plant_done = False
+        self.plant_steps: int | None = None  # the last step the plant said it published
+        self.done_at = 0.0
         self.drop, self.rng = drop, rng
         self.dropped = 0
         self.latency: list[tuple[int, int, float]] = []  # (step, from, seconds)
@@ -113,19 +116,35 @@ class _Inbox:
             self.cond.notify_all()
 
     def on_plant_done(self, sample: Any) -> None:
+        try:
+            steps = int(json.loads(sample.payload.to_bytes())["steps"])
+        except (ValueError, KeyError, TypeError):
+            steps = None  # not said: nothing more is waited for
         with self.cond:
-            self.plant_done = True
+            self.plant_done, self.plant_steps = True, steps
+            self.done_at = time.perf_counter()
             self.cond.notify_all()
+
+    def finished(self, after: int) -> bool:
+        """Whether no measurement past step ``after`` will come: the plant is done and
+        has published none later, or it did but that message has not come within
+        :data:`_FINAL_GRACE` seconds. Zenoh keeps the order of one key's messages, not
+        of two keys': the plant's "done" can overtake its last measurement."""
+        if not self.plant_done:
+            return False
+        if self.plant_steps is None or after >= self.plant_steps:
+            return True
+        return time.perf_counter() - self.done_at > _FINAL_GRACE
 
     def next_measurement(self, after: int, timeout: float) -> msg.Message | None:
         """The newest measurement of a step past ``after``, waiting at most ``timeout``."""
         deadline = time.perf_counter() + timeout
         with self.cond:
-            while not any(s > after for s in self.meas) and not self.plant_done:
+            while not any(s > after for s in self.meas) and not self.finished(after):
                 left = deadline - time.perf_counter()
                 if left <= 0:
                     return None
-                self.cond.wait(left)
+                self.cond.wait(min(left, _FINAL_GRACE) if self.plant_done else left)
             newer = [s for s in self.meas if s > after]
             return self.meas[max(newer)] if newer else None
 
@@ -287,7 +306,7 @@ class Agent:
                 if parent and not msg.process_alive(int(parent)):
                     self._finish("the launcher is gone", inbox)
                     return 4
-                if inbox.plant_done or time.perf_counter() - waited > spec.start_timeout:
+                if inbox.finished(k_last) or time.perf_counter() - waited > spec.start_timeout:
                     break
                 continue
             k = meas.step
