@@ -29,6 +29,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from iddc._runtime import FAST_COMPILE_FLAG  # (no JAX imported: iddc is lazy)
+
 CHILD = r"""
 import json, time
 import jax
@@ -55,17 +57,15 @@ for spec in config.controllers:
 print(json.dumps(out))
 """
 
-SETTINGS = {"default": {"IDDC_XLA_FLAGS": "off"}, "flag": {}}
+#: the environment of each setting's processes (the loops' child is plain Python, so
+#: the flag is set as prefer_fast_compilation would set it)
+SETTINGS = {"default": {"IDDC_XLA_FLAGS": "off"}, "flag": {"XLA_FLAGS": FAST_COMPILE_FLAG}}
 
 
 def _env(setting: str) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "IDDC_XLA_FLAGS")}
     env["JAX_PLATFORMS"] = "cpu"
     env.update(SETTINGS[setting])
-    if setting == "flag":  # what prefer_fast_compilation adds (a child process of
-        from iddc._runtime import FAST_COMPILE_FLAG  # this one starts no backend here)
-
-        env["XLA_FLAGS"] = FAST_COMPILE_FLAG
     return env
 
 

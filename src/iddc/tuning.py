@@ -159,6 +159,8 @@ def tune(
         an unknown kind, ``trials`` < 1, ``workers`` < 1, or a model-based kind
         without a model.
     """
+    from ._rollout import can_compile
+    from ._runtime import x64_enabled
     from .control._registry import KINDS, make_controller
     from .control._validation import Integer
     from .simulation import simulate
@@ -200,9 +202,6 @@ def tune(
         points.append({**base, **point})
     default = score(dict(base))  # alone: it compiles the program every trial runs
     results: list[tuple[dict[str, Any], float]] = [(dict(base), default)]
-    from ._rollout import can_compile
-    from ._runtime import x64_enabled
-
     x64 = x64_enabled()  # the caller's (thread-local) 64-bit mode, in every thread
     pure = can_compile(plant, np.dtype(np.float64 if x64 else np.float32))
     if workers == 1 or len(points) < 2 or not pure:
