@@ -129,3 +129,16 @@ def test_the_background_compilation_runs_in_the_callers_x64_mode(monkeypatch, x6
     for thread in threads:
         thread.join()
     assert seen == [x64, x64]  # one loop per controller, each in the caller's mode
+
+
+@pytest.mark.parametrize(
+    ("given", "name"),
+    [
+        ({}, "ring4"),  # the default run's folder keeps its name
+        ({"plant": {"name": "coupled_mimo"}}, "coupled_mimo"),
+        ({"plant": {"file": "plants/my arm.py"}}, "my_arm"),
+        ({"name": "mine", "plant": {"name": "formation"}}, "mine"),
+    ],
+)
+def test_a_run_is_named_after_its_plant_unless_named(given, name) -> None:
+    assert parse_config(given).name == name

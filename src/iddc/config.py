@@ -8,7 +8,7 @@ left out take a suite plant's recommended settings, then the defaults.
 
 Example (every key optional; the defaults are the built-in default run)::
 
-    name: ring4
+    name: ring4              # default: the plant's name (ring4 for ring4_siso)
     seed: 0
     steps: 200
     plant: {name: ring4_siso, options: {noise_std: 0.0}}
@@ -283,9 +283,26 @@ def parse_config(data: Any, *, source: str = "<config>", yaml_root: Any = None) 
             f"{source}: the config must be a mapping of keys; got {type(data).__name__}"
         )
     try:
-        return RunConfig.model_validate(_with_recommended(data))
+        return RunConfig.model_validate(_with_default_name(_with_recommended(data)))
     except ValidationError as exc:
         raise ConfigError(format_errors(exc, source, yaml_root)) from None
+
+
+def _with_default_name(data: dict[str, Any]) -> dict[str, Any]:
+    """``data`` with a run ``name`` where it has none: the plant's (a suite plant's
+    name, a plant file's stem; ``ring4`` for the default plant), so that a run's folder
+    says what ran."""
+    plant = data.get("plant")
+    if "name" in data or not isinstance(plant, dict):
+        return data
+    if isinstance(plant.get("name"), str) and plant["name"] != _DEFAULT_PLANT:
+        name = plant["name"]
+    elif isinstance(plant.get("file"), str) and plant.get("name") is None:
+        name = Path(plant["file"]).stem
+    else:
+        return data
+    name = re.sub(r"[^A-Za-z0-9_.-]+", "_", name)[:64].strip("_")
+    return {**data, "name": name} if name else data
 
 
 def _with_recommended(data: dict[str, Any]) -> dict[str, Any]:
