@@ -8,8 +8,9 @@ Reads one or more JSON results of ``benchmarks/robustness.py`` (several when the
 plants were run in separate processes), merges their cells and prints, per condition,
 the steady RMSE table of every controller (mean over seeds), then the goal check:
 per plant and condition the ratio of the tuned MPC to the one-step inverse without
-and with (tuned) residual compensation, and the horizons the tuning chose. Goal: at
-0 % noise ≤ 1 (no worse); at 1 % and 5 % < 1 (better).
+and with (tuned) residual compensation, and the horizons and bias estimators the
+tuning chose (one per seed). Goal: at 0 % noise ≤ 1 (no worse); at 1 % and 5 % < 1
+(better).
 """
 
 from __future__ import annotations
@@ -46,19 +47,20 @@ def main(argv: list[str] | None = None) -> int:
         "\n## MPC goal check: tuned MPC / one-step inverse (plain, tuned residual "
         "compensation); goal ≤ 1 at noise0, < 1 at noise1 and noise5"
     )
-    print("| condition | plant | mpc / one_step | mpc / one_step+res | horizons chosen |")
+    print("| condition | plant | mpc / one_step | mpc / one_step+res | chosen (H, estimator) |")
     print("|---|---|---|---|---|")
     for cond in conds:
         for plant in plants:
             m = mean.get((cond, plant, "mpc"))
             if m is None:
                 continue
-            hs = Counter(c["options"].get("horizon") for c in cells
-                         if c["condition"] == cond and c["plant"] == plant
+            hs = Counter((c["options"].get("horizon"), c["options"].get("estimator", "kalman"))
+                         for c in cells if c["condition"] == cond and c["plant"] == plant
                          and c["controller"] == "mpc")  # fmt: skip
             print(f"| {cond} | {plant} | {m / mean[(cond, plant, 'one_step')]:.3g} | "
                   f"{m / mean[(cond, plant, 'one_step+res')]:.3g} | "
-                  + ", ".join(f"H={h}: {n}" for h, n in sorted(hs.items())) + " |")  # fmt: skip
+                  + ", ".join(f"H={h} {e}: {n}" for (h, e), n in sorted(hs.items()))
+                  + " |")  # fmt: skip
     return 0
 
 

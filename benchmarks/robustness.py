@@ -2,6 +2,7 @@
 
     python benchmarks/robustness.py --seeds 5 --json bench-results/robustness.json
     python benchmarks/robustness.py --plants ring4_siso,coupled_mimo --conditions noise1,change
+    python benchmarks/robustness.py --seeds 2 --controllers one_step,one_step+res,mpc
 
 Conditions and controllers: see `benchmarks/robustness_protocol.py`. Prints, per condition, the
 mean steady RMSE over seeds of every controller on every plant, and the issue's goal
@@ -22,6 +23,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--plants", default=None, help="comma-separated suite plants (default all)")
     ap.add_argument("--conditions", default=None, help=f"subset of {list(CONDITIONS)}")
+    ap.add_argument("--controllers", default=None,
+                    help=f"comma-separated subset of {list(ROBUST_CONTROLLERS)}")
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--epochs", type=int, default=200)
@@ -31,15 +34,17 @@ def main(argv: list[str] | None = None) -> int:
     res = robustness(
         plants=args.plants.split(",") if args.plants else None,
         conditions=args.conditions.split(",") if args.conditions else None,
+        controllers=args.controllers.split(",") if args.controllers else None,
         seeds=args.seeds, steps=args.steps, epochs=args.epochs,
         log=lambda m: print(m, file=sys.stderr, flush=True),
     )  # fmt: skip
+    shown = res["config"]["controllers"]
     for cond, table in res["tables"].items():
         print(f"\n## {cond}: steady RMSE, mean over {args.seeds} seeds")
-        print("| plant | " + " | ".join(ROBUST_CONTROLLERS) + " |")
-        print("|---" * (len(ROBUST_CONTROLLERS) + 1) + "|")
+        print("| plant | " + " | ".join(shown) + " |")
+        print("|---" * (len(shown) + 1) + "|")
         for plant, row in table.items():
-            print(f"| {plant} | " + " | ".join(f"{row[c]:.3g}" for c in ROBUST_CONTROLLERS) + " |")
+            print(f"| {plant} | " + " | ".join(f"{row[c]:.3g}" for c in shown) + " |")
     goal = goal_check(res["tables"])
     if goal:
         print("\n## goal check at 1 % noise (ratios; goal: ≤ 0.2, ≤ 2, ≤ 1)")
@@ -53,11 +58,11 @@ def main(argv: list[str] | None = None) -> int:
     if rec:
         print("\n## change: steps until the error is back within 2 × its pre-change steady "
               "RMSE (10-step RMS; worst over seeds, — = never)")
-        print("| plant | " + " | ".join(ROBUST_CONTROLLERS) + " |")
-        print("|---" * (len(ROBUST_CONTROLLERS) + 1) + "|")
+        print("| plant | " + " | ".join(shown) + " |")
+        print("|---" * (len(shown) + 1) + "|")
         for plant in dict.fromkeys(c["plant"] for c in rec):
             row = []
-            for ctrl in ROBUST_CONTROLLERS:
+            for ctrl in shown:
                 vals = [c["recovery_steps"] for c in rec
                         if c["plant"] == plant and c["controller"] == ctrl]  # fmt: skip
                 row.append("—" if not vals or None in vals else str(max(vals)))

@@ -22,8 +22,8 @@ table per condition of steady RMSE (mean over seeds) for ``paper``, ``plus``,
 feed-forward, the one-step inverse with and without residual compensation, the MPC,
 MFAC, PID and the oracle. The peers are tuned (:func:`iddc.tune` on the tuning seed,
 never an evaluation seed): MFAC and PID once per plant and condition, the residual
-filter of the one-step inverse and the MPC (horizon, r_du, memory, bias_filter:
-:func:`tune_mpc`)
+filter of the one-step inverse and the MPC (horizon, r_du, memory, bias_filter,
+estimator: :func:`tune_mpc`)
 per fitted model; every cell records the options it ran with.
 Used by ``benchmarks/robustness.py``; every cell goes through :func:`iddc.run_cell`.
 """
@@ -71,15 +71,31 @@ ROBUST_CONTROLLERS = (
 
 
 def tune_mpc(
-    plant: Any, ref: np.ndarray, model: Any, *, steps: int, trials: int
-) -> dict[str, Any]:
+    plant: Any, ref: np.ndarray, model: Any, *, steps: int, trials: int,
+    one_step: dict[str, Any] | None = None,
+) -> dict[str, Any]:  # fmt: skip
     """The MPC's best options over :data:`MPC_HORIZONS`: at each horizon ``trials``
-    // 2 (at least 1) closed loops of :func:`iddc.tune` (its r_du, memory and
-    bias_filter), the best score over all horizons kept."""
+    // 2 (at least 1) closed loops of :func:`iddc.tune` (its r_du, memory,
+    bias_filter and estimator), the best score over all horizons kept. At H = 1 the
+    MPCs that are the one-step inverses are candidates too, so that the MPC's search
+    contains the peers it generalises: the plain inverse (no disturbance model, no
+    input penalty) and, given ``one_step`` (the one-step inverse's tuned options on
+    this model), the compensated one (``estimator="residual"`` with its residual
+    filter)."""
     from iddc.tuning import tune
 
+    def candidates(h: int) -> list[dict[str, Any]]:
+        if h != 1:
+            return []
+        out: list[dict[str, Any]] = [{"disturbance": False, "r_du": 0.0}]
+        if one_step is not None:
+            a = float(one_step.get("residual_filter", 0.0))
+            out.append({"estimator": "residual", "r_du": 0.0, "bias_filter": a})
+        return out
+
     results = [tune("mpc", plant, ref, model=model, steps=steps, base={"horizon": h},
-                    trials=max(1, trials // 2)) for h in MPC_HORIZONS]  # fmt: skip
+                    trials=max(1, trials // 2), candidates=candidates(h))
+               for h in MPC_HORIZONS]  # fmt: skip
     return min(results, key=lambda r: r.score).best
 
 
@@ -112,14 +128,15 @@ _SPECS: dict[str, tuple[str, dict[str, Any], str]] = {
 
 
 def _cell(name: str, opts: dict[str, Any], seed: int, steps: int, epochs: int,
-          data_steps: int) -> RunConfig:  # fmt: skip
-    """The pipeline's cell: every controller of :data:`ROBUST_CONTROLLERS`, tuned
-    options given by the protocol (so the cell's own tuning is off), no monitor."""
+          data_steps: int, controllers: Sequence[str]) -> RunConfig:  # fmt: skip
+    """The pipeline's cell: ``controllers`` (labels of :data:`ROBUST_CONTROLLERS`),
+    tuned options given by the protocol (so the cell's own tuning is off), no
+    monitor."""
     return RunConfig(
         name="robustness", seed=seed, steps=steps, plant=PlantSpec(name=name, options=opts),
         data=DataSpec(steps=data_steps), model=ModelSpec(epochs=epochs),
         controllers=[ControllerSpec(kind=_SPECS[c][0], label=_SPECS[c][2], **_SPECS[c][1])
-                     for c in ROBUST_CONTROLLERS],
+                     for c in controllers],
         tune=TuneSpec(enabled=False), monitor=False, figures=[],
     )  # fmt: skip
 
@@ -132,10 +149,13 @@ def robustness(
     steps: int = 300,
     epochs: int = 200,
     tune_trials: int = 16,
+    controllers: Sequence[str] | None = None,
     log: Callable[[str], None] = lambda msg: None,
 ) -> dict[str, Any]:
     """Run the experiments; returns ``{"cells": [...], "tables": {condition: {plant:
-    {controller: mean steady RMSE}}}, "config": {...}}`` (JSON-ready)."""
+    {controller: mean steady RMSE}}}, "config": {...}}`` (JSON-ready).
+    ``controllers``: a subset of :data:`ROBUST_CONTROLLERS` (default all; a peer
+    not among them is not tuned)."""
     import jax
 
     from iddc import benchmarks
@@ -148,6 +168,13 @@ def robustness(
     bad = [c for c in conds if c not in CONDITIONS]
     if bad:
         raise ParameterError(f"unknown conditions {bad}; valid: {list(CONDITIONS)}")
+    chosen = list(controllers or ROBUST_CONTROLLERS)
+    bad = [c for c in chosen if c not in ROBUST_CONTROLLERS]
+    if bad:
+        raise ParameterError(f"unknown controllers {bad}; valid: {list(ROBUST_CONTROLLERS)}")
+    wanted = {_TUNED_AS[c] for c in chosen if c in _TUNED_AS}
+    if "mpc" in wanted:
+        wanted.add("one_step")  # its tuned filter is a candidate of the MPC's search
     cells: list[dict[str, Any]] = []
     for name in plants:
         opts = {"n_agents": 20} if name == "scalable_ring" else {}
@@ -159,20 +186,24 @@ def robustness(
             # the peers tuned once per plant and condition on the tuning seed (the
             # one-step inverse per model, below); IDDOTTC's presets are not tuned
             tuned = {k: tune(k, plant, ref, steps=steps, trials=tune_trials).best
-                     for k in ("mfac", "pid")}  # fmt: skip
+                     for k in ("mfac", "pid") if k in wanted}  # fmt: skip
             for seed in range(seeds):
-                config = _cell(name, opts, seed, steps, epochs, spec["data_steps"])
+                config = _cell(name, opts, seed, steps, epochs, spec["data_steps"], chosen)
                 model = fit_model(config, record_data(config, plant))
-                tuned["one_step"] = tune("one_step", plant, ref, model=model, steps=steps,
-                                         trials=tune_trials).best  # fmt: skip
-                tuned["mpc"] = tune_mpc(plant, ref, model, steps=steps, trials=tune_trials)
+                if "one_step" in wanted:
+                    tuned["one_step"] = tune("one_step", plant, ref, model=model,
+                                             steps=steps, trials=tune_trials).best  # fmt: skip
+                if "mpc" in wanted:
+                    tuned["mpc"] = tune_mpc(plant, ref, model, steps=steps, trials=tune_trials,
+                                            one_step=tuned["one_step"])  # fmt: skip
                 change = None
                 if spec["change"] is not None:
                     change = (steps // 2, changed_plant(plant, spec["change"]))
-                given = {_SPECS[label][2]: tuned[kind] for label, kind in _TUNED_AS.items()}
+                given = {_SPECS[label][2]: tuned[kind] for label, kind in _TUNED_AS.items()
+                         if label in chosen}  # fmt: skip
                 res = run_cell(config, plant=plant, reference=ref, model=model, tuned=given,
                                plant_change=change)  # fmt: skip
-                for label in ROBUST_CONTROLLERS:
+                for label in chosen:
                     traj = res.trajectories[_SPECS[label][2]]
                     m = res.metrics[_SPECS[label][2]]
                     cells.append({"plant": name, "condition": cond, "seed": seed,
@@ -185,13 +216,13 @@ def robustness(
                         )
                 log(f"{name:14s} {cond:9s} seed {seed}: " + ", ".join(
                     f"{c['controller']} {c['steady_rmse']:.3g}"
-                    for c in cells[-len(ROBUST_CONTROLLERS):]))  # fmt: skip
+                    for c in cells[-len(chosen):]))  # fmt: skip
         # programs are shared within a plant (compile once); a new plant's are new, so
         # the old ones go (a long run otherwise exhausts the memory maps)
         jax.clear_caches()
     return {"cells": cells, "tables": _tables(cells), "config": {
         "plants": plants, "conditions": conds, "seeds": seeds, "steps": steps,
-        "epochs": epochs}}  # fmt: skip
+        "epochs": epochs, "controllers": chosen}}  # fmt: skip
 
 
 def _tables(cells: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, float]]]:
@@ -209,6 +240,8 @@ def goal_check(tables: dict[str, Any]) -> dict[str, dict[str, Any]]:
     ≤ 2 × oracle; paper ≤ feed-forward."""
     out = {}
     for plant, row in tables.get("noise1", {}).items():
+        if not {"mfac", "one_step", "plus", "oracle", "paper", "feedforward"} <= set(row):
+            continue  # a run of some of the controllers
         best = min(row["mfac"], row["one_step"])
         out[plant] = {
             "plus_vs_best_baseline": row["plus"] / best,

@@ -217,6 +217,31 @@ def test_horizon_one_with_a_bias_filter_is_the_residual_compensated_inverse() ->
     np.testing.assert_allclose(np.asarray(mpc.U), np.asarray(one.U), atol=1e-5)
 
 
+def test_the_residual_estimator_makes_horizon_one_the_compensated_inverse() -> None:
+    """A model error that follows the trajectory (a wrong gain on y): the Kalman bank,
+    started from a noise level, takes gains below 1 and so differs from the one-step
+    inverse with residual compensation; ``estimator="residual"`` takes each residual as
+    it is (d̂ = z), and H = 1 is then that inverse for any ``bias_filter``."""
+    f = _tanh_cubic
+    plant = _ring_plant(f, n=1, m=1, bounds=1.0)
+    model = _ring_plant(lambda y, phi, u: f(y, phi, u) + 0.15 * y, n=1, m=1, bounds=1.0,
+                        check=False)  # fmt: skip
+    ref = iddc.reference.sine(STEPS, 3, 1, amplitude=0.4, period=20.0, phase_step=0.5)
+    for a in (0.0, 0.6):
+        one = iddc.simulate(
+            plant, OneStepInverse(model, compensation="residual", residual_filter=a), ref,
+            STEPS,
+        )  # fmt: skip
+        res = iddc.simulate(plant, MPC(model, horizon=1, r_du=0.0, estimator="residual",
+                                       bias_filter=a), ref, STEPS)  # fmt: skip
+        kal = iddc.simulate(plant, MPC(model, horizon=1, r_du=0.0, bias_filter=a,
+                                       noise_std=0.05), ref, STEPS)  # fmt: skip
+        np.testing.assert_allclose(np.asarray(res.U), np.asarray(one.U), atol=1e-6)
+        assert np.all(np.asarray(res.diagnostics["kalman_gain"]) == 1.0)
+        assert np.min(np.asarray(kal.diagnostics["kalman_gain"])) < 1.0  # the premise
+        assert np.max(np.abs(np.asarray(kal.U) - np.asarray(one.U))) > 1e-3
+
+
 def test_jacobi_exchange_predicts_the_coupled_neighbours() -> None:
     """With the exact model, the plan's two-step prediction ŷ(k+2) is off only through
     the neighbours' φ(k+1): their references (``none``) or their exchanged plans
@@ -272,6 +297,7 @@ def test_registered_for_configs_and_the_cli() -> None:
         ({"memory": 1.0}, r"memory must be a real number in \(1, inf\)"),
         ({"bias_filter": 1.0}, r"bias_filter must be a real number in \[0, 1\); got 1.0"),
         ({"disturbance": "yes"}, r"disturbance must be True or False; got 'yes'"),
+        ({"estimator": "ekf"}, r"estimator must be one of \['kalman', 'residual'\]; got 'ekf'"),
         ({"coordination": "gauss"}, r"coordination must be one of \['none', 'jacobi'\]"),
         ({"sweeps": 0}, r"sweeps must be an integer >= 1"),
         ({"solver": "sqp"}, r"solver must be one of \['gauss-newton', 'rti'\]; got 'sqp'"),

@@ -7,7 +7,7 @@ import pytest
 import iddc
 from iddc import benchmarks
 from iddc._errors import ParameterError
-from iddc.tuning import SPACES, TUNING_SEED
+from iddc.tuning import CHOICES, SPACES, TUNING_SEED
 
 
 @pytest.fixture(scope="module")
@@ -75,6 +75,23 @@ def test_fixed_options_stay_and_the_result_is_json_ready(ring):
     assert d["best"] == res.best and len(d["trials"]) == 6
 
 
+def test_structural_choices_are_drawn_and_candidates_tried_as_given(ring):
+    """The MPC's estimator is drawn from its choices (each value its own program); a
+    candidate is tried as it is, right after the defaults, and scored as the same
+    closed loop run by hand on the tuning seed; a fixed choice stays."""
+    plant, ref = ring
+    cand = {"estimator": "residual", "r_du": 0.0, "bias_filter": 0.3}
+    res = iddc.tune("mpc", plant, ref, model=plant, base={"horizon": 1}, trials=6,
+                    candidates=[cand])  # fmt: skip
+    assert len(res.trials) == 7 and res.trials[1][0] == {"horizon": 1, **cand}
+    assert {opts["estimator"] for opts, _ in res.trials[2:]} == set(CHOICES["mpc"]["estimator"])
+    by_hand = iddc.simulate(plant, iddc.MPC(plant, horizon=1, **cand), ref, 150, seed=TUNING_SEED)
+    assert res.trials[1][1] == by_hand.metrics()["overall"]["steady_rmse"]
+    held = iddc.tune("mpc", plant, ref, model=plant, base={"horizon": 1, "estimator": "kalman"},
+                     fixed={"estimator"}, trials=3)  # fmt: skip
+    assert all(opts["estimator"] == "kalman" for opts, _ in held.trials)
+
+
 @pytest.mark.parametrize(
     ("args", "kw", "match"),
     [
@@ -82,6 +99,7 @@ def test_fixed_options_stay_and_the_result_is_json_ready(ring):
         (("mfac",), {"trials": 0}, "trials must be an integer >= 1"),
         (("mfac",), {"workers": 0}, "workers must be an integer >= 1"),
         (("one_step",), {}, "needs the learned model"),
+        (("mfac",), {"candidates": [0.3]}, r"candidates must be dicts of options; got 0.3"),
     ],
 )
 def test_bad_tuning_requests_are_refused(ring, args, kw, match):

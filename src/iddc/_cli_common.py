@@ -122,7 +122,7 @@ def controller_hyperparameters(config: Any, base: Path | None) -> dict[str, dict
     from . import pipeline as cell
     from .config import load_plant
     from .simulation import hyperparameters
-    from .tuning import SPACES
+    from .tuning import CHOICES, SPACES
 
     plant = load_plant(config.plant, base)
     model = cell.untrained_model(config, plant) if cell.needs_model(config) else None
@@ -130,7 +130,8 @@ def controller_hyperparameters(config: Any, base: Path | None) -> dict[str, dict
     for spec in config.controllers:
         tuned: list[str] = []
         if cell.is_tuned(config, spec):
-            tuned = [k for k in SPACES.get(spec.kind, {}) if k not in spec.options]
+            space = [*SPACES.get(spec.kind, {}), *CHOICES.get(spec.kind, {})]
+            tuned = [k for k in space if k not in spec.options]
         ctrl = cell.build_controller(config, spec, model=model, plant=plant,
                                      options=cell.start_options(config, spec))  # fmt: skip
         values = hyperparameters(ctrl)

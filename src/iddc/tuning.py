@@ -27,10 +27,17 @@ kind            space (the defaults are always trial 0)
                 the given (or suggested) c
 ``one_step``    residual_filter ∈ [0, 0.95] (with residual compensation on)
 ``mpc``         r_du ∈ [1e-4, 1] (log), memory ∈ [10, 300] (log),
-                bias_filter ∈ [0, 0.95], at the given
-                horizon (a horizon is a program of its own: to choose one, tune
-                at each, e.g. ``base={"horizon": h}``, and keep the best)
+                bias_filter ∈ [0, 0.95], estimator ∈ {kalman, residual}, at
+                the given horizon (a horizon is a program of its own: to choose
+                one, tune at each, e.g. ``base={"horizon": h}``, and keep the
+                best)
 ==============  =============================================================
+
+A choice (:data:`CHOICES`) is drawn uniformly; each of its values is a program of its
+own, compiled by the first trial that draws it. ``candidates`` are points the search
+always tries besides the defaults: a special case known to be good (the MPC at
+H = 1 with the one-step inverse's tuned residual filter contains that peer), or a
+previous tuning's best.
 """
 
 from __future__ import annotations
@@ -38,6 +45,7 @@ from __future__ import annotations
 import math
 import os
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -45,7 +53,7 @@ import numpy as np
 
 from ._errors import IDDCError, ParameterError
 
-__all__ = ["PEERS", "SPACES", "TUNING_SEED", "TuneResult", "base_options", "tune"]
+__all__ = ["CHOICES", "PEERS", "SPACES", "TUNING_SEED", "TuneResult", "base_options", "tune"]
 
 #: The noise seed of every tuning run (evaluation runs use seeds 0, 1, 2, …).
 TUNING_SEED = 7919
@@ -69,6 +77,12 @@ SPACES: dict[str, dict[str, tuple[float, float, str]]] = {
         "bias_filter": (0.0, 0.95, "lin"),
     },
 }  # fmt: skip
+
+#: kind -> parameter -> its values, drawn uniformly (structural options: each value
+#: changes the program)
+CHOICES: dict[str, dict[str, tuple[Any, ...]]] = {
+    "mpc": {"estimator": ("kalman", "residual")},
+}
 
 
 @dataclass
@@ -104,12 +118,18 @@ def base_options(kind: str, options: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _sample(space: dict[str, tuple[float, float, str]], rng: np.random.Generator) -> dict:
-    out = {}
+def _sample(
+    space: dict[str, tuple[float, float, str]],
+    choices: dict[str, tuple[Any, ...]],
+    rng: np.random.Generator,
+) -> dict:
+    out: dict[str, Any] = {}
     for name, (lo, hi, scale) in space.items():
         u = rng.uniform()
         out[name] = float(math.exp(math.log(lo) + u * (math.log(hi) - math.log(lo)))
                           if scale == "log" else lo + u * (hi - lo))  # fmt: skip
+    for name, values in choices.items():  # after the numbers: their draws stay as they were
+        out[name] = values[int(rng.integers(len(values)))]
     return out
 
 
@@ -126,6 +146,7 @@ def tune(
     skip: int | None = None,
     fixed: Any = (),
     workers: int | None = None,
+    candidates: Any = (),
 ) -> TuneResult:
     """Tune controller ``kind``'s hyper-parameters on ``plant`` and ``reference``.
 
@@ -144,6 +165,8 @@ def tune(
     skip : the steady window's start, as in :meth:`iddc.Trajectory.metrics`.
     fixed : names of parameters not to tune (set by the user: they stay as in
         ``base``).
+    candidates : options (dicts) tried besides the defaults, each over ``base``
+        (the trials' count grows by their number).
     workers : threads that run trials at once (default: 2, or 1 on a one-core
         machine); the results do not depend on it. Trials on a plant that is not a
         plain JAX function (a black-box or stateful plant: a device, a simulator with
@@ -156,8 +179,8 @@ def tune(
     Raises
     ------
     ParameterError
-        an unknown kind, ``trials`` < 1, ``workers`` < 1, or a model-based kind
-        without a model.
+        an unknown kind, ``trials`` < 1, ``workers`` < 1, a candidate that is not a
+        dict, or a model-based kind without a model.
     """
     from ._rollout import can_compile
     from ._runtime import x64_enabled
@@ -176,6 +199,10 @@ def tune(
     horizon = ref.shape[0] - 2 if steps is None else int(steps)
     base = base_options(kind, base or {})
     space = {k: v for k, v in SPACES[kind].items() if k not in set(fixed)}
+    choices = {k: v for k, v in CHOICES.get(kind, {}).items() if k not in set(fixed)}
+    bad = [c for c in candidates if not isinstance(c, Mapping)]
+    if bad:
+        raise ParameterError(f"candidates must be dicts of options; got {bad[0]!r}")
     sign = 1.0
     if kind == "iddottc":
         c0 = base.get("c", -0.3)
@@ -194,9 +221,9 @@ def tune(
         val = traj.metrics(skip=skip)["overall"]["steady_rmse"]
         return float(val) if math.isfinite(val) else math.inf
 
-    points = []
+    points = [{**base, **dict(c)} for c in candidates]
     for _ in range(trials - 1 if space else 0):  # drawn in order: the same for any workers
-        point = _sample(space, rng)
+        point = _sample(space, choices, rng)
         if "c" in point:
             point["c"] = sign * point["c"]
         points.append({**base, **point})

@@ -3,11 +3,11 @@ r"""Offset-free nonlinear MPC on the learned model, decentralised (beyond the pa
 The peer a control engineer would pick with a learned model of each agent: every
 agent plans its own inputs over a horizon of H steps on its own model, under the
 input box, penalising input moves, and applies the first (receding horizon). With
-the disturbance model on, a bias estimate d̂ (the same noise-aware filter as
-IDDOTTC's ``compensation="kalman"``, :mod:`iddc.control._estimator`) is added to
-every prediction and the filtered output ỹ is the plan's initial state, so that a
-model bias leaves no steady offset (Muske & Badgwell 2002; Pannocchia & Rawlings
-2003).
+the disturbance model on, a bias estimate d̂ (by default the same noise-aware filter
+as IDDOTTC's ``compensation="kalman"``, :mod:`iddc.control._estimator`; or the last
+one-step residual, as dynamic matrix control estimates it) is added to every
+prediction and the filtered output ỹ is the plan's initial state, so that a model
+bias leaves no steady offset (Muske & Badgwell 2002; Pannocchia & Rawlings 2003).
 
 Decentralised information: agent i uses its own measured (or filtered) output, its
 neighbours' measured outputs at step k, and for the later stages of the horizon its
@@ -117,14 +117,26 @@ class MPC(Controller):
 
     With ``disturbance=True`` the one-step model error
     :math:`z_i(k) = y_i(k) - \hat f_i(x_i(k-1))`, with the measured regressor
-    :math:`x_i(k-1) = [y_i(k-1); \varphi_i(k-1); u_i(k-1)]`, feeds the noise-aware
-    bias filter
-    (a bank of fixed-gain filters; the gain with the least innovation variance over
-    ``memory`` steps is used); the estimate :math:`\hat d_i(k)`, through the
-    ``bias_filter``, enters every prediction, and the filtered output
+    :math:`x_i(k-1) = [y_i(k-1); \varphi_i(k-1); u_i(k-1)]`, gives the bias
+    estimate :math:`\hat d_i(k)`, which, through the ``bias_filter``, enters every
+    prediction; the filtered output
     :math:`\tilde y_i(k) = \hat f_i(x_i(k-1)) + \hat d_i(k)` is the
     initial state: a constant model bias leaves no steady offset. Without it,
-    :math:`\hat d \equiv 0` and :math:`\tilde y = y`.
+    :math:`\hat d \equiv 0` and :math:`\tilde y = y`. Two estimators:
+
+    - ``estimator="kalman"``: the noise-aware bias filter (a bank of fixed-gain
+      filters; the gain with the least innovation variance over ``memory`` steps is
+      used), which averages white measurement noise out of d̂;
+    - ``estimator="residual"``: :math:`\hat d_i(k) = z_i(k)`, the last residual as
+      it is (the output-disturbance estimate of dynamic matrix control, Cutler &
+      Ramaker 1980), so :math:`\tilde y = y`. Without noise a learned model's error
+      is not white but follows the trajectory, and the newest residual is its best
+      estimate: the bank, started from the fit's held-out error as its noise level,
+      averages it for the first tens of steps, and in fast transients keeps gains
+      below 1. With this estimator, H = 1 and no input penalties the MPC is the
+      one-step inverse with ``compensation="residual"`` and
+      ``residual_filter`` = ``bias_filter``, so a tuning over both estimators
+      contains that peer.
 
     Parameters
     ----------
@@ -147,15 +159,17 @@ class MPC(Controller):
         ``solver="rti"`` projected Newton iterations of its QP (default 2).
     disturbance : bool, default True
         Estimate the model's bias and remove it (offset-free).
+    estimator : {"kalman", "residual"}, default "kalman"
+        The bias estimate d̂ (above; changes the program).
     memory : float > 1, default 50
-        Window, in steps, of the bias filter's innovation statistics.
+        Window, in steps, of the Kalman bias filter's innovation statistics.
     bias_filter : float in [0, 1), default 0
         Pole a of a first-order low-pass on the bias estimate the plan predicts with,
         :math:`\bar d(k) = a \bar d(k-1) + (1 - a) \hat d(k)` (the robustness filter
         of internal-model control on the plant–model mismatch; the state ỹ keeps
-        d̂). Still offset-free (d̄ = d̂ at steady state). Without noise the bias filter
-        takes each residual as it is, and H = 1 with this pole is the one-step
-        inverse with ``compensation="residual"``, ``residual_filter=a``.
+        d̂). Still offset-free (d̄ = d̂ at steady state). With
+        ``estimator="residual"``, H = 1 with this pole is the one-step inverse with
+        ``compensation="residual"``, ``residual_filter=a``.
     noise_std : float, array (N,) or (N, n), or None
         The sensor noise, if known: the bias filter's starting noise level (else the
         model's one-step error on its fit's held-out data).
@@ -206,6 +220,7 @@ class MPC(Controller):
     parameters: ClassVar[dict[str, Constraint]] = {
         "horizon": Integer(min=1), "iterations": Integer(min=1, allow_none=True),
         "solver": OneOf(("gauss-newton", "rti")), "disturbance": Boolean(),
+        "estimator": OneOf(("kalman", "residual")),
         "coordination": OneOf(("none", "jacobi")), "sweeps": Integer(min=1),
         "terminal": Real(0.0), "memory": SHARED["memory"],
         "bias_filter": SHARED["bias_filter"],
@@ -215,6 +230,7 @@ class MPC(Controller):
     horizon: int = eqx.field(static=True)
     iterations: int = eqx.field(static=True)
     disturbance: bool = eqx.field(static=True)
+    estimator: str = eqx.field(static=True)
     coordination: str = eqx.field(static=True)
     sweeps: int = eqx.field(static=True)
     solver: str = eqx.field(static=True)
@@ -241,6 +257,7 @@ class MPC(Controller):
         terminal: float = 1.0,
         iterations: int | None = None,
         disturbance: bool = True,
+        estimator: str = "kalman",
         memory: float = 50.0,
         bias_filter: float = 0.0,
         noise_std: Any = None,
@@ -251,7 +268,8 @@ class MPC(Controller):
         n_agents, n, m = check_model(model, "MPC")
         p = validate("MPC", {
             "horizon": horizon, "solver": solver, "iterations": iterations,
-            "disturbance": disturbance, "coordination": coordination, "sweeps": sweeps,
+            "disturbance": disturbance, "estimator": estimator,
+            "coordination": coordination, "sweeps": sweeps,
             "terminal": terminal, "memory": memory, "bias_filter": bias_filter,
         }, self.parameters)  # fmt: skip
         weights = validate("MPC", {"q": q, "r_du": r_du, "r_u": r_u}, {
@@ -264,6 +282,7 @@ class MPC(Controller):
             _DEFAULT_ITERATIONS[self.solver] if p["iterations"] is None else p["iterations"]
         )
         self.disturbance = p["disturbance"]
+        self.estimator = p["estimator"]
         self.coordination = p["coordination"]
         self.sweeps = p["sweeps"]
         self.q, self.r_du, self.r_u = (jnp.asarray(weights[w]) for w in ("q", "r_du", "r_u"))
@@ -331,10 +350,13 @@ class MPC(Controller):
         )
         phi0 = gather(y)
         if self.disturbance:
-            est = estimator_update(
-                state.estimator, y - state.prediction, valid & state.started,
-                memory=self.memory.astype(dtype),
-            )  # fmt: skip
+            fresh = valid & state.started
+            if self.estimator == "residual":  # d̂(k) = z(k) (gain 1), held where invalid
+                d = jnp.where(fresh, y - state.prediction, state.estimator.d)
+                est = state.estimator._replace(d=d, gain=jnp.ones_like(d))
+            else:
+                est = estimator_update(state.estimator, y - state.prediction, fresh,
+                                       memory=self.memory.astype(dtype))  # fmt: skip
             forecast = state.prediction + est.d
             y0 = jnp.where(state.started, forecast, y)
             a = self.bias_filter.astype(dtype)  # d̄ = a d̄ + (1 − a) d̂, held where invalid
@@ -418,7 +440,7 @@ class MPC(Controller):
     def diagnostics(self, state: MPCState) -> dict[str, jax.Array]:
         """``saturated`` (N,) bool; ``cost`` (N,): the plan's horizon cost J;
         ``bias_norm`` (N,): ‖d̂_i(k)‖; with the disturbance model, ``kalman_gain``
-        (N, n): the bias filter's gain."""
+        (N, n): the bias filter's gain (1 with ``estimator="residual"``)."""
         lo = jnp.asarray(self.u_lower, state.u.dtype)
         hi = jnp.asarray(self.u_upper, state.u.dtype)
         out = {
