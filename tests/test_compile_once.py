@@ -145,6 +145,10 @@ def _float64_model() -> Any:
 
 _RUNS: dict[str, tuple[Any, Any]] = {}
 
+#: The cases whose programs XLA's element-wise emitter (the suite's setting) fuses
+#: differently inside the scan and alone: run with XLA's default code generator.
+_DEFAULT_CODEGEN = ("plus, plant change",)
+
 
 def _run_case(case: str) -> tuple[Any, Any]:
     with jax.enable_x64(True):
@@ -155,8 +159,9 @@ def _run_case(case: str) -> tuple[Any, Any]:
 
 
 def save_runs(folder: str) -> None:
-    """Every case by both loops into ``folder`` (the child process below)."""
-    for i, case in enumerate(_CASES):
+    """The :data:`_DEFAULT_CODEGEN` cases by both loops into ``folder`` (the child
+    process below)."""
+    for i, case in enumerate(_DEFAULT_CODEGEN):
         for run, name in zip(_run_case(case), ("compiled", "python"), strict=True):
             run.save(Path(folder) / f"{i}-{name}.npz")
 
@@ -166,17 +171,17 @@ def _fast_compile_flag() -> bool:
 
 
 def _compiled_and_python(case: str) -> tuple[Any, Any]:
-    """The case run by the compiled loop and by the Python loop, with XLA's default
-    CPU code generator (each case once per module: the bitwise test and the
-    early-stop test below read the same runs).
+    """The case run by the compiled loop and by the Python loop (each case once per
+    module: the bitwise test and the early-stop test below read the same runs).
 
     Bitwise equality needs XLA to compile the controller's and the plant's operations
     alike inside the scan and alone. Its default code generator does; the element-wise
     emitter that ``iddc.prefer_fast_compilation`` selects (the suite's setting, as the
-    command line's) fuses some reductions differently in the two programs (1e-14 apart
-    in float64: ``test_..._to_rounding`` below). So where that flag is on, every case
-    runs once in a child process with XLA's default."""
-    if not _RUNS and _fast_compile_flag():
+    command line's) does for every case but :data:`_DEFAULT_CODEGEN` (``plus``: some
+    reductions fuse differently in the two programs, 1e-14 apart in float64,
+    ``test_..._to_rounding`` below). So where that flag is on, those cases run once in
+    a child process with XLA's default; the others run here, in the suite's setting."""
+    if case in _DEFAULT_CODEGEN and case not in _RUNS and _fast_compile_flag():
         with tempfile.TemporaryDirectory() as tmp:
             env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
             code = ("import sys; sys.path.insert(0, sys.argv[1]); import iddc; "
@@ -188,7 +193,7 @@ def _compiled_and_python(case: str) -> tuple[Any, Any]:
                 timeout=900,
             )  # fmt: skip
             assert out.returncode == 0, out.stderr[-3000:]
-            for i, name in enumerate(_CASES):
+            for i, name in enumerate(_DEFAULT_CODEGEN):
                 _RUNS[name] = tuple(
                     iddc.Trajectory.load(Path(tmp) / f"{i}-{run}.npz")
                     for run in ("compiled", "python")

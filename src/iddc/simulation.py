@@ -229,9 +229,9 @@ def simulate(
         JAX function (its class keeps ``Plant.step``/``Plant.measure`` and its step
         makes no host callback) and there is no ``measurement_fault`` hook; both give
         the same trajectories (bitwise on CPU in float64 with XLA's default code
-        generator; to rounding, about 1e-14, with the one
-        :func:`iddc.prefer_fast_compilation` selects). ``True`` where that is not
-        possible is a ParameterError.
+        generator; with the one :func:`iddc.prefer_fast_compilation` selects, bitwise
+        too except for ``IDDOTTC.plus``, to rounding, about 1e-14). ``True`` where
+        that is not possible is a ParameterError.
 
     Returns
     -------
