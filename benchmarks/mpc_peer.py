@@ -5,12 +5,14 @@
     python benchmarks/mpc_peer.py bench-results/robustness.json [more.json ...]
 
 Reads one or more JSON results of ``benchmarks/robustness.py`` (several when the
-plants were run in separate processes), merges their cells and prints, per condition,
+plants were run in separate processes, or when some controllers were run again with
+``--controllers``), merges their cells (a later file's cell replaces an earlier one of
+the same plant, condition, seed and controller) and prints, per condition,
 the steady RMSE table of every controller (mean over seeds), then the goal check:
 per plant and condition the ratio of the tuned MPC to the one-step inverse without
 and with (tuned) residual compensation, and the horizons and bias estimators the
-tuning chose (one per seed). Goal: at 0 % noise ≤ 1 (no worse); at 1 % and 5 % < 1
-(better).
+tuning chose (one per seed; ``none``: no disturbance model). Goal: at 0 % noise ≤ 1
+(no worse); at 1 % and 5 % < 1 (better).
 """
 
 from __future__ import annotations
@@ -23,11 +25,22 @@ from pathlib import Path
 import numpy as np
 
 
+def _estimator(options: dict) -> str:
+    """The bias estimate an MPC cell ran with: ``kalman``, ``residual`` or ``none``."""
+    if options.get("disturbance", True) is False:
+        return "none"
+    return str(options.get("estimator", "kalman"))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("results", nargs="+", type=Path)
     args = ap.parse_args(argv)
-    cells = [c for p in args.results for c in json.loads(p.read_text())["cells"]]
+    merged: dict[tuple[str, str, int, str], dict] = {}
+    for path in args.results:
+        for c in json.loads(path.read_text())["cells"]:
+            merged[(c["plant"], c["condition"], c["seed"], c["controller"])] = c
+    cells = list(merged.values())
     controllers = list(dict.fromkeys(c["controller"] for c in cells))
     acc: dict[tuple[str, str, str], list[float]] = {}
     for c in cells:
@@ -54,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
             m = mean.get((cond, plant, "mpc"))
             if m is None:
                 continue
-            hs = Counter((c["options"].get("horizon"), c["options"].get("estimator", "kalman"))
+            hs = Counter((c["options"].get("horizon"), _estimator(c["options"]))
                          for c in cells if c["condition"] == cond and c["plant"] == plant
                          and c["controller"] == "mpc")  # fmt: skip
             print(f"| {cond} | {plant} | {m / mean[(cond, plant, 'one_step')]:.3g} | "
