@@ -313,7 +313,16 @@ def precompile(config: RunConfig, plant: Any, ref: np.ndarray) -> list[threading
         model = cell.untrained_model(config, plant)
     except IDDCError:
         return []
-    specs = [(spec, cell.start_options(config, spec)) for spec in config.controllers]
+    from .tuning import CHOICES
+
+    specs = []
+    for spec in config.controllers:
+        options = cell.start_options(config, spec)
+        specs.append((spec, options))
+        if cell.is_tuned(config, spec):  # the tuning's other programs (the MPC's estimators)
+            for name, values in CHOICES.get(spec.kind, {}).items():
+                if name not in spec.options:
+                    specs += [(spec, {**options, name: v}) for v in values[1:]]
     # JAX's x64 mode of the caller (``with jax.enable_x64(True):`` is thread-local): the
     # threads compile the programs the caller will run, not their float32 cousins
     import jax

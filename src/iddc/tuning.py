@@ -79,7 +79,7 @@ SPACES: dict[str, dict[str, tuple[float, float, str]]] = {
 }  # fmt: skip
 
 #: kind -> parameter -> its values, drawn uniformly (structural options: each value
-#: changes the program)
+#: changes the program); the first is the kind's default
 CHOICES: dict[str, dict[str, tuple[Any, ...]]] = {
     "mpc": {"estimator": ("kalman", "residual")},
 }
