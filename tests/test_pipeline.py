@@ -142,3 +142,30 @@ def test_the_background_compilation_runs_in_the_callers_x64_mode(monkeypatch, x6
 )
 def test_a_run_is_named_after_its_plant_unless_named(given, name) -> None:
     assert parse_config(given).name == name
+
+
+def test_the_background_compilation_covers_a_tuned_peers_structural_choices(monkeypatch):
+    """A tuned MPC's search draws its bias estimator (each a program of its own): both
+    programs are compiled beside the fit, unless the config fixes the estimator."""
+    from iddc import _run_parts
+    from iddc import pipeline as cell_mod
+
+    def loops(controllers: list[dict]) -> list[tuple[str, str]]:
+        seen: list[tuple[str, str]] = []
+
+        def record(config, plant, ctrl, ref, **kw):
+            seen.append((ctrl.name, getattr(ctrl, "estimator", "-")))
+            raise RuntimeError("recorded")  # the warm-up ignores failures
+
+        monkeypatch.setattr(cell_mod, "close_loop", record)
+        config = parse_config({"steps": 10, "model": {"hidden": [4]},
+                               "controllers": controllers})  # fmt: skip
+        plant = benchmarks.make("ring4_siso")
+        ref = benchmarks.default_reference("ring4_siso", 10)
+        for thread in _run_parts.precompile(config, plant, ref):
+            thread.join()
+        return sorted(seen)
+
+    assert loops([{"kind": "mpc"}]) == [("mpc", "kalman"), ("mpc", "residual")]
+    assert loops([{"kind": "mpc", "estimator": "residual"}]) == [("mpc", "residual")]
+    assert loops([{"kind": "pid"}]) == [("pid", "-")]
