@@ -253,7 +253,7 @@ def _dotted(node: Any) -> str:
 def test_the_source_never_unpickles_evaluates_or_imports_from_data() -> None:
     """Static check of src/iddc: no unpickling or eval; every np.load says
     allow_pickle=False; modules are executed only by config.load_plant (the named user
-    plant file) and imported by name only by the lazy public API."""
+    plant file; in _plant_file.py) and imported by name only by the lazy public API."""
     import ast
 
     problems = []
@@ -271,7 +271,7 @@ def test_the_source_never_unpickles_evaluates_or_imports_from_data() -> None:
                 if not (isinstance(kw.get("allow_pickle"), ast.Constant)
                         and kw["allow_pickle"].value is False):  # fmt: skip
                     problems.append(where + " without allow_pickle=False")
-            if name.endswith("exec_module") and rel != "config.py":
+            if name.endswith("exec_module") and rel != "_plant_file.py":
                 problems.append(where)
             if name.endswith("import_module") and rel != "__init__.py":
                 problems.append(where)

@@ -24,7 +24,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("simulation", "_rollout", "trajectory", "loop"),
     ("monitor", "tuning"),
     ("plotting", "report"),
-    ("config", "_config_errors", "pipeline"),
+    ("config", "_config_errors", "_plant_file", "pipeline"),
     ("runs", "_run_folder", "_run_parts", "sweep", "_sweep_report", "bench", "deploy", "testing"),
     ("cli", "_cli_common", "_cli_display", "_cli_scale", "__main__"),
 ]
