@@ -100,6 +100,7 @@ def test_structural_choices_are_drawn_and_candidates_tried_as_given(ring):
         (("mfac",), {"workers": 0}, "workers must be an integer >= 1"),
         (("one_step",), {}, "needs the learned model"),
         (("mfac",), {"candidates": [0.3]}, r"candidates must be dicts of options; got 0.3"),
+        (("mfac",), {"candidates": {"rho": 0.5}}, r"candidates must be a list of option dicts"),
     ],
 )
 def test_bad_tuning_requests_are_refused(ring, args, kw, match):

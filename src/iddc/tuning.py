@@ -128,7 +128,7 @@ def _sample(
         u = rng.uniform()
         out[name] = float(math.exp(math.log(lo) + u * (math.log(hi) - math.log(lo)))
                           if scale == "log" else lo + u * (hi - lo))  # fmt: skip
-    for name, values in choices.items():  # after the numbers: their draws stay as they were
+    for name, values in choices.items():  # after the numbers (kinds without draw as before)
         out[name] = values[int(rng.integers(len(values)))]
     return out
 
@@ -200,6 +200,8 @@ def tune(
     base = base_options(kind, base or {})
     space = {k: v for k, v in SPACES[kind].items() if k not in set(fixed)}
     choices = {k: v for k, v in CHOICES.get(kind, {}).items() if k not in set(fixed)}
+    if isinstance(candidates, Mapping | str):
+        raise ParameterError(f"candidates must be a list of option dicts; got {candidates!r}")
     bad = [c for c in candidates if not isinstance(c, Mapping)]
     if bad:
         raise ParameterError(f"candidates must be dicts of options; got {bad[0]!r}")
@@ -222,7 +224,7 @@ def tune(
         return float(val) if math.isfinite(val) else math.inf
 
     points = [{**base, **dict(c)} for c in candidates]
-    for _ in range(trials - 1 if space else 0):  # drawn in order: the same for any workers
+    for _ in range(trials - 1 if space or choices else 0):  # in order: same for any workers
         point = _sample(space, choices, rng)
         if "c" in point:
             point["c"] = sign * point["c"]
