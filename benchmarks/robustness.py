@@ -26,6 +26,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--controllers", default=None,
                     help=f"comma-separated subset of {list(ROBUST_CONTROLLERS)}")
     ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--tune-seeds", type=int, default=1,
+                    help="noise seeds each tuning trial is scored on (every peer alike)")
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--epochs", type=int, default=200)
     ap.add_argument("--json", default=None, help="write the results here")
@@ -35,6 +37,7 @@ def main(argv: list[str] | None = None) -> int:
         plants=args.plants.split(",") if args.plants else None,
         conditions=args.conditions.split(",") if args.conditions else None,
         controllers=args.controllers.split(",") if args.controllers else None,
+        tune_seeds=args.tune_seeds,
         seeds=args.seeds, steps=args.steps, epochs=args.epochs,
         log=lambda m: print(m, file=sys.stderr, flush=True),
     )  # fmt: skip

@@ -72,7 +72,7 @@ ROBUST_CONTROLLERS = (
 
 def tune_mpc(
     plant: Any, ref: np.ndarray, model: Any, *, steps: int, trials: int,
-    one_step: dict[str, Any] | None = None,
+    one_step: dict[str, Any] | None = None, seeds: int = 1,
 ) -> dict[str, Any]:  # fmt: skip
     """The MPC's best options over :data:`MPC_HORIZONS`: at each horizon ``trials``
     // 2 (at least 1) closed loops of :func:`iddc.tune` (its r_du, memory,
@@ -81,7 +81,7 @@ def tune_mpc(
     contains the peers it generalises: the plain inverse (no disturbance model, no
     input penalty) and, given ``one_step`` (the one-step inverse's tuned options on
     this model), the compensated one (``estimator="residual"`` with its residual
-    filter)."""
+    filter). ``seeds``: tuning seeds per trial (:func:`iddc.tune`)."""
     from iddc.tuning import tune
 
     def candidates(h: int) -> list[dict[str, Any]]:
@@ -94,7 +94,7 @@ def tune_mpc(
         return out
 
     results = [tune("mpc", plant, ref, model=model, steps=steps, base={"horizon": h},
-                    trials=max(1, trials // 2), candidates=candidates(h))
+                    trials=max(1, trials // 2), candidates=candidates(h), seeds=seeds)
                for h in MPC_HORIZONS]  # fmt: skip
     return min(results, key=lambda r: r.score).best
 
@@ -150,12 +150,14 @@ def robustness(
     epochs: int = 200,
     tune_trials: int = 16,
     controllers: Sequence[str] | None = None,
+    tune_seeds: int = 1,
     log: Callable[[str], None] = lambda msg: None,
 ) -> dict[str, Any]:
     """Run the experiments; returns ``{"cells": [...], "tables": {condition: {plant:
     {controller: mean steady RMSE}}}, "config": {...}}`` (JSON-ready).
     ``controllers``: a subset of :data:`ROBUST_CONTROLLERS` (default all; a peer
-    not among them is not tuned)."""
+    not among them is not tuned). ``tune_seeds``: noise seeds each tuning trial is
+    scored on (the same for every peer)."""
     import jax
 
     from iddc import benchmarks
@@ -185,17 +187,21 @@ def robustness(
             ref = _reference(spec["reference"], name, steps, opts)
             # the peers tuned once per plant and condition on the tuning seed (the
             # one-step inverse per model, below); IDDOTTC's presets are not tuned
-            tuned = {k: tune(k, plant, ref, steps=steps, trials=tune_trials).best
+            tuned = {k: tune(k, plant, ref, steps=steps, trials=tune_trials,
+                             seeds=tune_seeds).best
                      for k in ("mfac", "pid") if k in wanted}  # fmt: skip
             for seed in range(seeds):
                 config = _cell(name, opts, seed, steps, epochs, spec["data_steps"], chosen)
                 model = fit_model(config, record_data(config, plant))
                 if "one_step" in wanted:
                     tuned["one_step"] = tune("one_step", plant, ref, model=model,
-                                             steps=steps, trials=tune_trials).best  # fmt: skip
+                                             steps=steps, trials=tune_trials,
+                                             seeds=tune_seeds).best  # fmt: skip
                 if "mpc" in wanted:
-                    tuned["mpc"] = tune_mpc(plant, ref, model, steps=steps, trials=tune_trials,
-                                            one_step=tuned["one_step"])  # fmt: skip
+                    tuned["mpc"] = tune_mpc(
+                        plant, ref, model, steps=steps, trials=tune_trials,
+                        one_step=tuned["one_step"], seeds=tune_seeds,
+                    )  # fmt: skip
                 change = None
                 if spec["change"] is not None:
                     change = (steps // 2, changed_plant(plant, spec["change"]))
@@ -222,7 +228,7 @@ def robustness(
         jax.clear_caches()
     return {"cells": cells, "tables": _tables(cells), "config": {
         "plants": plants, "conditions": conds, "seeds": seeds, "steps": steps,
-        "epochs": epochs, "controllers": chosen}}  # fmt: skip
+        "epochs": epochs, "controllers": chosen, "tune_seeds": tune_seeds}}  # fmt: skip
 
 
 def _tables(cells: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, float]]]:

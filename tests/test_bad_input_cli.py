@@ -89,6 +89,8 @@ CASES: list[Row] = [
      r"\.yaml:2: model\.hidden\[1\]: Input should be a valid integer \(got 4\.9\)"),
     ("config/float-as-int", lambda c: load_config(config(c, "tune: {trials: 3.0}\n")),
      ConfigError, r"tune\.trials: Input should be a valid integer \(got 3\.0\)"),
+    ("config/no-tuning-seeds", lambda c: load_config(config(c, "tune: {seeds: 0}\n")),
+     ConfigError, r"tune\.seeds: Input should be greater than or equal to 1 \(got 0\)"),
     ("config/plant-file-exits",
      lambda c: plant_of(c, "plant: {file: exits.py}\n"), ConfigError,
      r"plant\.file: importing .*exits\.py called sys\.exit\(3\); a plant file defines "

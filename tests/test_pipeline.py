@@ -169,3 +169,23 @@ def test_the_background_compilation_covers_a_tuned_peers_structural_choices(monk
     assert loops([{"kind": "mpc"}]) == [("mpc", "kalman"), ("mpc", "residual")]
     assert loops([{"kind": "mpc", "estimator": "residual"}]) == [("mpc", "residual")]
     assert loops([{"kind": "pid"}]) == [("pid", "-")]
+
+
+def test_the_configs_tuning_seeds_reach_the_search(monkeypatch):
+    from iddc import pipeline as cell_mod
+    from iddc import tuning
+
+    seen = {}
+
+    def fake(kind, plant, reference, **kw):
+        seen.update(kw)
+        return tuning.TuneResult(kind=kind, best={}, score=0.0, default=0.0,
+                                 seed=tuning.TUNING_SEED, seeds=kw["seeds"])  # fmt: skip
+
+    monkeypatch.setattr(tuning, "tune", fake)
+    config = parse_config({"steps": 10, "tune": {"seeds": 3, "trials": 5},
+                           "controllers": [{"kind": "pid"}]})  # fmt: skip
+    plant = benchmarks.make("ring4_siso")
+    ref = benchmarks.default_reference("ring4_siso", 10)
+    out = cell_mod.tuned_options(config, config.controllers[0], plant, ref, None)
+    assert seen["seeds"] == 3 and seen["trials"] == 5 and out["seeds"] == 3

@@ -67,6 +67,18 @@ def test_a_stateful_host_plant_is_never_stepped_from_two_threads():
     assert max(overlaps) == 1
 
 
+def test_several_tuning_seeds_score_the_mean_of_their_closed_loops(ring):
+    plant, ref = ring
+    res = iddc.tune("pid", plant, ref, trials=3, seeds=2, workers=1)
+    one = iddc.tune("pid", plant, ref, trials=3, workers=1)
+    assert [o for o, _ in res.trials] == [o for o, _ in one.trials]  # the same points
+    for options, score in res.trials:
+        by_hand = [iddc.simulate(plant, iddc.PID(plant, **options), ref, 150, seed=s)
+                   .metrics()["overall"]["steady_rmse"] for s in (TUNING_SEED, TUNING_SEED + 1)]
+        assert score == pytest.approx(sum(by_hand) / 2, rel=1e-12)
+    assert res.to_dict()["seeds"] == 2 and res.seeds == 2
+
+
 def test_fixed_options_stay_and_the_result_is_json_ready(ring):
     plant, ref = ring
     res = iddc.tune("pid", plant, ref, trials=6, base={"kd": 0.0}, fixed={"kd"})
@@ -98,6 +110,7 @@ def test_structural_choices_are_drawn_and_candidates_tried_as_given(ring):
         (("lqr",), {}, "cannot tune controller kind 'lqr'"),
         (("mfac",), {"trials": 0}, "trials must be an integer >= 1"),
         (("mfac",), {"workers": 0}, "workers must be an integer >= 1"),
+        (("mfac",), {"seeds": 0}, "seeds must be an integer >= 1"),
         (("one_step",), {}, "needs the learned model"),
         (("mfac",), {"candidates": [0.3]}, r"candidates must be dicts of options; got 0.3"),
         (("mfac",), {"candidates": {"rho": 0.5}}, r"candidates must be a list of option dicts"),

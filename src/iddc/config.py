@@ -217,10 +217,12 @@ class TuneSpec(Strict):
     """Tune the peers before they run (:func:`iddc.tune`): every controller whose kind
     is in ``kinds`` gets the options it does not set from a seeded search of
     ``trials`` closed loops on the run's plant and reference (noise from the tuning
-    seed, never the run's). ``tune: false`` (or ``true``) is short for ``enabled``."""
+    seed, never the run's; with ``seeds`` > 1 each trial scores the mean over that many
+    noise seeds). ``tune: false`` (or ``true``) is short for ``enabled``."""
 
     enabled: bool = True
     trials: Annotated[StrictInt, Field(ge=1, le=10_000)] = 24
+    seeds: Annotated[StrictInt, Field(ge=1, le=100)] = 1
     #: kinds with a search space (:data:`iddc.tuning.SPACES`)
     kinds: list[str] = Field(default_factory=lambda: list(PEERS))
 

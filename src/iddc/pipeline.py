@@ -195,6 +195,7 @@ def tuned_options(
         spec.kind, plant, reference, model=model, steps=config.steps,
         base={k: v for k, v in options.items() if k != "label"},
         trials=config.tune.trials, skip=config.metrics.skip, fixed=set(spec.options),
+        seeds=config.tune.seeds,
     )  # fmt: skip
     return res.to_dict()
 

@@ -7,7 +7,10 @@ stated space (log-uniform where a parameter is a scale, uniform where it is a
 fraction), always including the defaults, scored by the steady RMSE of a closed
 loop on the given plant and reference with measurement noise drawn from a
 *tuning seed* (:data:`TUNING_SEED`, never one of the evaluation seeds 0, 1, …),
-so that no evaluation run is the run the parameters were chosen on.
+so that no evaluation run is the run the parameters were chosen on. Under
+measurement noise one realisation's score cannot tell laws a few per cent apart:
+``seeds=S`` scores each trial by the mean over the S noise seeds from the tuning
+seed on.
 
 Every trial of one kind shares one compiled program (the hyper-parameters are
 array leaves), so a trial costs one warm closed loop: tens of milliseconds for the
@@ -88,8 +91,9 @@ CHOICES: dict[str, dict[str, tuple[Any, ...]]] = {
 @dataclass
 class TuneResult:
     """What :func:`tune` found: the ``best`` options (the ``base`` options with the
-    tuned values), their ``score`` (steady RMSE on the tuning seed), the ``default``
-    score, and every trial as ``(options, score)``."""
+    tuned values), their ``score`` (steady RMSE on the tuning seed, the mean over
+    ``seeds`` noise seeds from it), the ``default`` score, and every trial as
+    ``(options, score)``."""
 
     kind: str
     best: dict[str, Any]
@@ -98,12 +102,14 @@ class TuneResult:
     seed: int
     trials: list[tuple[dict[str, Any], float]] = field(default_factory=list)
     seconds: float = 0.0
+    seeds: int = 1
 
     def to_dict(self) -> dict[str, Any]:
         clean = lambda v: None if not math.isfinite(v) else v  # noqa: E731
         return {
             "kind": self.kind, "best": self.best, "score": clean(self.score),
-            "default": clean(self.default), "seed": self.seed, "seconds": self.seconds,
+            "default": clean(self.default), "seed": self.seed, "seeds": self.seeds,
+            "seconds": self.seconds,
             "trials": [{"options": o, "score": clean(s)} for o, s in self.trials],
         }  # fmt: skip
 
@@ -147,6 +153,7 @@ def tune(
     fixed: Any = (),
     workers: int | None = None,
     candidates: Any = (),
+    seeds: int = 1,
 ) -> TuneResult:
     """Tune controller ``kind``'s hyper-parameters on ``plant`` and ``reference``.
 
@@ -167,6 +174,9 @@ def tune(
         ``base``).
     candidates : options (dicts) tried besides the defaults, each over ``base``
         (the trials' count grows by their number).
+    seeds : closed loops per trial, with the noise of seeds ``seed``, ``seed + 1``,
+        …; the score is the mean of their steady RMSEs (with measurement noise, one
+        realisation's score cannot tell laws a few per cent apart).
     workers : threads that run trials at once (default: 2, or 1 on a one-core
         machine); the results do not depend on it. Trials on a plant that is not a
         plain JAX function (a black-box or stateful plant: a device, a simulator with
@@ -191,6 +201,7 @@ def tune(
     if kind not in SPACES:
         raise ParameterError(f"cannot tune controller kind {kind!r}; tunable: {sorted(SPACES)}")
     trials = Integer(min=1).check("trials", trials)
+    seeds = Integer(min=1).check("seeds", seeds)
     workers = Integer(min=1).check("workers", min(2, os.cpu_count() or 1) if workers is None
                                    else workers)  # fmt: skip
     if KINDS[kind].needs_model and model is None:
@@ -213,15 +224,18 @@ def tune(
     t0 = time.perf_counter()
 
     def score(options: dict[str, Any]) -> float:
-        try:
-            ctrl = make_controller(kind, model=model, plant=plant, options=options)
-            traj = simulate(plant, ctrl, ref, horizon, seed=seed)
-        except IDDCError:
-            return math.inf
-        if not traj.ok:
-            return math.inf
-        val = traj.metrics(skip=skip)["overall"]["steady_rmse"]
-        return float(val) if math.isfinite(val) else math.inf
+        vals = []
+        for s in range(seed, seed + seeds):
+            try:
+                ctrl = make_controller(kind, model=model, plant=plant, options=options)
+                traj = simulate(plant, ctrl, ref, horizon, seed=s)
+            except IDDCError:
+                return math.inf
+            if not traj.ok:
+                return math.inf
+            vals.append(float(traj.metrics(skip=skip)["overall"]["steady_rmse"]))
+        val = float(np.mean(vals))
+        return val if math.isfinite(val) else math.inf
 
     points = [{**base, **dict(c)} for c in candidates]
     for _ in range(trials - 1 if space or choices else 0):  # in order: same for any workers
@@ -248,4 +262,4 @@ def tune(
             results += list(zip(points, pool.map(trial, points), strict=True))
     best, best_score = min(results, key=lambda r: r[1])
     return TuneResult(kind=kind, best=best, score=best_score, default=default, seed=seed,
-                      trials=results, seconds=time.perf_counter() - t0)  # fmt: skip
+                      trials=results, seconds=time.perf_counter() - t0, seeds=seeds)  # fmt: skip
