@@ -225,15 +225,15 @@ def tune(
 
     def score(options: dict[str, Any]) -> float:
         vals = []
-        for s in range(seed, seed + seeds):
-            try:
-                ctrl = make_controller(kind, model=model, plant=plant, options=options)
+        try:
+            ctrl = make_controller(kind, model=model, plant=plant, options=options)
+            for s in range(seed, seed + seeds):  # one controller, a closed loop per seed
                 traj = simulate(plant, ctrl, ref, horizon, seed=s)
-            except IDDCError:
-                return math.inf
-            if not traj.ok:
-                return math.inf
-            vals.append(float(traj.metrics(skip=skip)["overall"]["steady_rmse"]))
+                if not traj.ok:
+                    return math.inf
+                vals.append(float(traj.metrics(skip=skip)["overall"]["steady_rmse"]))
+        except IDDCError:
+            return math.inf
         val = float(np.mean(vals))
         return val if math.isfinite(val) else math.inf
 
