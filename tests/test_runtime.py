@@ -4,13 +4,12 @@ import os
 import subprocess
 import sys
 
-import jaxlib
 import pytest
 
 import iddc
-from iddc._runtime import _FLAG_VERIFIED, FAST_COMPILE_FLAG
+from iddc._runtime import FAST_COMPILE_FLAG, flag_verified
 
-VERIFIED = tuple(int(p) for p in jaxlib.__version__.split(".")[:2]) in _FLAG_VERIFIED
+VERIFIED = flag_verified()
 
 
 def _python(code: str, **env: str) -> list[str]:

@@ -69,8 +69,9 @@ def prefer_fast_compilation() -> bool:
     (47.7–50.9 s → 39.2–42.5 s from a cold cache), with the same metrics to every
     printed digit and no measurable change in the warm step at N = 1,000
     (``benchmarks/compile_flags.py``). Trajectories may differ at float rounding: the
-    compiled and the step-by-step loop agree to about 1e-14 in float64 under it,
-    bitwise under XLA's default code generator. The command line, its agent and sweep
+    compiled and the step-by-step loop of ``IDDOTTC.plus`` agree to about 1e-14 in
+    float64 under it (the other tested controllers bitwise), bitwise under XLA's
+    default code generator. The command line, its agent and sweep
     processes and the tests call it; call it at the start of your own program, before
     JAX computes anything (XLA reads its flags when its backend starts).
 
@@ -96,13 +97,7 @@ def prefer_fast_compilation() -> bool:
         return False
     if "xla_cpu_use_fusion_emitters" in flags:
         return FAST_COMPILE_FLAG in flags.split()
-    try:
-        import jaxlib
-
-        release = tuple(int(p) for p in jaxlib.__version__.split(".")[:2])
-    except (ImportError, AttributeError, ValueError):  # pragma: no cover
-        return False
-    if release not in _FLAG_VERIFIED:
+    if not flag_verified():
         return False
     if "jax" in sys.modules:  # (not importing JAX here: the command line starts fast)
         from jax._src import xla_bridge
@@ -111,6 +106,18 @@ def prefer_fast_compilation() -> bool:
             return False
     os.environ["XLA_FLAGS"] = f"{flags} {FAST_COMPILE_FLAG}".strip()
     return True
+
+
+def flag_verified() -> bool:
+    """Whether the installed jaxlib is a release whose XLA is known to have
+    :data:`FAST_COMPILE_FLAG` (:data:`_FLAG_VERIFIED`)."""
+    try:
+        import jaxlib
+
+        release = tuple(int(p) for p in jaxlib.__version__.split(".")[:2])
+    except (ImportError, AttributeError, ValueError):  # pragma: no cover
+        return False
+    return release in _FLAG_VERIFIED
 
 
 def x64_enabled() -> bool:
