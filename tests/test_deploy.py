@@ -282,6 +282,11 @@ def hard_timeout():
 #: folder's stages and the compiled programs (deploy_env)
 STEPS = 40
 
+#: the neighbour-message timeout (s) of the deployments without faults, which must
+#: equal the single-process run: long, so that a machine loaded by the other test
+#: worker cannot turn a slow message into a substitution (once seen with 5 s)
+NO_FAULT_TIMEOUT = 30.0
+
 
 def _config(root: Path, steps: int, timeout: float) -> Path:
     path = root / f"dep-{steps}-{timeout:g}.yaml"
@@ -293,7 +298,7 @@ def test_four_agent_processes_reproduce_the_single_process_run(deploy_env, hard_
     hard_timeout(400)
     from iddc.deploy import deploy
 
-    cfg = _config(deploy_env, STEPS, 5.0)
+    cfg = _config(deploy_env, STEPS, NO_FAULT_TIMEOUT)
     res = deploy(cfg, out=deploy_env / "run")
     s = res.summary
     assert s["agents"] == 4 and s["status"] == "SUCCESS", s["message"]
@@ -323,7 +328,7 @@ def test_external_numpy_plant_reproduces_the_single_process_run(deploy_env, hard
     from iddc.deploy import deploy
 
     port = msg.free_port()
-    cfg = _config(deploy_env, STEPS, 5.0)
+    cfg = _config(deploy_env, STEPS, NO_FAULT_TIMEOUT)
     log = deploy_env / "external_plant.log"
     with open(log, "wb") as fh:
         plant = subprocess.Popen(
