@@ -1,0 +1,90 @@
+"""The recommended controller against the goals of the plus issue, from robustness runs.
+
+    python benchmarks/robustness.py --seeds 5 --conditions noise0 --json bench-results/n0.json
+    python benchmarks/robustness.py --seeds 5 --tune-seeds 3 --conditions noise1,noise5 \\
+        --json bench-results/n15.json
+    python benchmarks/plus_goals.py bench-results/n0.json bench-results/n15.json
+
+Reads one or more JSON results of ``benchmarks/robustness.py`` and merges their cells
+(a later file's cell replaces an earlier one of the same plant, condition, seed and
+controller: runs of some controllers only, e.g. the MPC's, can be added). Prints, per
+noise condition, the steady RMSE of every controller (mean over the seeds; ``(n=…)``
+where a controller has fewer seeds than the others), then per plant and condition:
+
+- plus / the best tuned peer (the one-step inverses, the MPC, MFAC, PID). Goal: ≤ 0.3
+  at 0 % noise, ≤ 0.7 at 1 %;
+- plus / the best other law of iddc, the oracle excepted. Goal: ≤ 1 (at 0, 1 and 5 %);
+- plus / the paper's law. Goal: ≤ 1.05 everywhere.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+CONTROLLERS = ("paper", "plus", "feedforward", "one_step", "one_step+res", "mpc", "mfac",
+               "pid", "oracle")  # fmt: skip
+PEERS = ("one_step", "one_step+res", "mpc", "mfac", "pid")
+OTHERS = ("paper", "feedforward", *PEERS)
+#: the goal of plus / the best tuned peer per condition (None: none)
+PEER_GOAL = {"noise0": 0.3, "noise1": 0.7, "noise5": None}
+
+
+def merge(paths: list[Path]) -> dict[tuple[str, str, str], list[float]]:
+    """(condition, plant, controller) -> the steady RMSE of each seed."""
+    cells: dict[tuple[str, str, int, str], float] = {}
+    for path in paths:
+        for c in json.loads(path.read_text())["cells"]:
+            cells[(c["plant"], c["condition"], c["seed"], c["controller"])] = c["steady_rmse"]
+    out: dict[tuple[str, str, str], list[float]] = defaultdict(list)
+    for (plant, cond, _, ctrl), value in cells.items():  # in the files' order
+        out[(cond, plant, ctrl)].append(value)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("results", nargs="+", type=Path)
+    args = ap.parse_args(argv)
+    acc = merge(args.results)
+    plants = list(dict.fromkeys(plant for _, plant, _ in acc))
+    conds = [c for c in PEER_GOAL if any(k[0] == c for k in acc)]
+    for cond in conds:
+        counts = [len(v) for k, v in acc.items() if k[0] == cond]
+        print(f"\n### {cond}: steady RMSE, mean over {max(counts)} seeds")
+        print("| plant | " + " | ".join(CONTROLLERS) + " |")
+        print("|---" * (len(CONTROLLERS) + 1) + "|")
+        for plant in plants:
+            row = []
+            for ctrl in CONTROLLERS:
+                v = acc.get((cond, plant, ctrl), [])
+                n = "" if len(v) == max(counts) else f" (n={len(v)})"
+                row.append(f"{np.mean(v):.3g}{n}" if v else "—")
+            print(f"| {plant} | " + " | ".join(row) + " |")
+    print("\n### goals: plus / best tuned peer, plus / best other law, plus / paper")
+    print(
+        "| condition | plant | plus / best peer (goal) | best peer | plus / best other "
+        "(≤ 1) | best other | plus / paper (≤ 1.05) |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for cond in conds:
+        for plant in plants:
+            m = {c: float(np.mean(acc[(cond, plant, c)])) for c in CONTROLLERS
+                 if acc.get((cond, plant, c))}  # fmt: skip
+            if "plus" not in m or "paper" not in m:
+                continue
+            peer = min((c for c in PEERS if c in m), key=m.__getitem__)
+            other = min((c for c in OTHERS if c in m), key=m.__getitem__)
+            goal = PEER_GOAL[cond]
+            print(f"| {cond} | {plant} | {m['plus'] / m[peer]:.3g}"
+                  f"{f' (≤ {goal:g})' if goal else ''} | {peer} | {m['plus'] / m[other]:.3g} | "
+                  f"{other} | {m['plus'] / m['paper']:.3g} |")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
