@@ -15,6 +15,11 @@ where a controller has fewer seeds than the others), then per plant and conditio
   at 0 % noise, ≤ 0.7 at 1 %;
 - plus / the best other law of iddc, the oracle excepted. Goal: ≤ 1 (at 0, 1 and 5 %);
 - plus / the paper's law. Goal: ≤ 1.05 everywhere.
+
+With cells of the ``change`` condition (the plant's input effect × 1.2 at half the
+horizon, 1 % noise) also their steady RMSE table, plus / paper there, and the steps
+each law takes to be back within 2 × its pre-change steady RMSE (worst over the seeds;
+``—``: not back on some seed). Goal for plus: ≤ 30 steps.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ import argparse
 import json
 from collections import defaultdict
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -34,16 +40,37 @@ OTHERS = ("paper", "feedforward", *PEERS)
 PEER_GOAL = {"noise0": 0.3, "noise1": 0.7, "noise5": None}
 
 
-def merge(paths: list[Path]) -> dict[tuple[str, str, str], list[float]]:
-    """(condition, plant, controller) -> the steady RMSE of each seed."""
-    cells: dict[tuple[str, str, int, str], float] = {}
+def merge(paths: list[Path], key: str = "steady_rmse") -> dict[tuple[str, str, str], list[Any]]:
+    """(condition, plant, controller) -> the cells' ``key`` (steady RMSE, or
+    ``recovery_steps``: None where the error never came back) of each seed."""
+    cells: dict[tuple[str, str, int, str], Any] = {}
     for path in paths:
         for c in json.loads(path.read_text())["cells"]:
-            cells[(c["plant"], c["condition"], c["seed"], c["controller"])] = c["steady_rmse"]
-    out: dict[tuple[str, str, str], list[float]] = defaultdict(list)
+            if key == "steady_rmse" or c["condition"] == "change":  # a failed run: None
+                cells[(c["plant"], c["condition"], c["seed"], c["controller"])] = c.get(key)
+    out: dict[tuple[str, str, str], list[Any]] = defaultdict(list)
     for (plant, cond, _, ctrl), value in cells.items():  # in the files' order
         out[(cond, plant, ctrl)].append(value)
     return out
+
+
+def _change(acc: dict, paths: list[Path], plants: list[str]) -> None:
+    rec = merge(paths, "recovery_steps")
+    print(
+        "\n### change: plus / paper (≤ 1.05), and the steps until the error is back within "
+        "2 × its pre-change steady RMSE (worst over seeds; goal for plus ≤ 30)"
+    )
+    print("| plant | plus / paper | " + " | ".join(c for c in CONTROLLERS if c != "oracle") + " |")
+    print("|---" * len(CONTROLLERS) + "|---|")
+    for plant in plants:
+        if not acc.get(("change", plant, "plus")):
+            continue
+        ratio = np.mean(acc[("change", plant, "plus")]) / np.mean(acc[("change", plant, "paper")])
+        steps = []
+        for ctrl in CONTROLLERS[:-1]:
+            v = rec.get(("change", plant, ctrl), [])
+            steps.append("—" if not v or None in v else str(max(v)))
+        print(f"| {plant} | {ratio:.3g} | " + " | ".join(steps) + " |")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -53,7 +80,8 @@ def main(argv: list[str] | None = None) -> int:
     acc = merge(args.results)
     plants = list(dict.fromkeys(plant for _, plant, _ in acc))
     conds = [c for c in PEER_GOAL if any(k[0] == c for k in acc)]
-    for cond in conds:
+    shown = [*conds, *(["change"] if any(k[0] == "change" for k in acc) else [])]
+    for cond in shown:
         counts = [len(v) for k, v in acc.items() if k[0] == cond]
         print(f"\n### {cond}: steady RMSE, mean over {max(counts)} seeds")
         print("| plant | " + " | ".join(CONTROLLERS) + " |")
@@ -83,6 +111,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"| {cond} | {plant} | {m['plus'] / m[peer]:.3g}"
                   f"{f' (≤ {goal:g})' if goal else ''} | {peer} | {m['plus'] / m[other]:.3g} | "
                   f"{other} | {m['plus'] / m['paper']:.3g} |")  # fmt: skip
+    if "change" in shown:
+        _change(acc, args.results, plants)
     return 0
 
 
