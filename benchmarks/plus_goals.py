@@ -93,12 +93,11 @@ def main(argv: list[str] | None = None) -> int:
                 n = "" if len(v) == max(counts) else f" (n={len(v)})"
                 row.append(f"{np.mean(v):.3g}{n}" if v else "—")
             print(f"| {plant} | " + " | ".join(row) + " |")
-    print("\n### goals: plus / best tuned peer, plus / best other law, plus / paper")
-    print(
-        "| condition | plant | plus / best peer (goal) | best peer | plus / best other "
-        "(≤ 1) | best other | plus / paper (≤ 1.05) |"
-    )
-    print("|---|---|---|---|---|---|---|")
+    if conds:
+        print("\n### goals: plus / best tuned peer, plus / best other law, plus / paper")
+        print("| condition | plant | plus / best peer (goal) | best peer | plus / best "
+              "other (≤ 1) | best other | plus / paper (≤ 1.05) |")  # fmt: skip
+        print("|---|---|---|---|---|---|---|")
     for cond in conds:
         for plant in plants:
             m = {c: float(np.mean(acc[(cond, plant, c)])) for c in CONTROLLERS
