@@ -18,11 +18,11 @@ tuning chose (one per seed; ``none``: no disturbance model). Goal: at 0 % noise 
 from __future__ import annotations
 
 import argparse
-import json
 from collections import Counter
 from pathlib import Path
 
 import numpy as np
+from robustness_protocol import by_law, merged_cells
 
 
 def _estimator(options: dict) -> str:
@@ -36,15 +36,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("results", nargs="+", type=Path)
     args = ap.parse_args(argv)
-    merged: dict[tuple[str, str, int, str], dict] = {}
-    for path in args.results:
-        for c in json.loads(path.read_text())["cells"]:
-            merged[(c["plant"], c["condition"], c["seed"], c["controller"])] = c
-    cells = list(merged.values())
+    cells = merged_cells(args.results)
     controllers = list(dict.fromkeys(c["controller"] for c in cells))
-    acc: dict[tuple[str, str, str], list[float]] = {}
-    for c in cells:
-        acc.setdefault((c["condition"], c["plant"], c["controller"]), []).append(c["steady_rmse"])
+    acc = by_law(cells)
     conds = list(dict.fromkeys(c["condition"] for c in cells))
     plants = list(dict.fromkeys(c["plant"] for c in cells))
     seeds = len({c["seed"] for c in cells})

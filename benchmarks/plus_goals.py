@@ -25,12 +25,11 @@ each law takes to be back within 2 × its pre-change steady RMSE (worst over the
 from __future__ import annotations
 
 import argparse
-import json
-from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from robustness_protocol import by_law, merged_cells
 
 CONTROLLERS = ("paper", "plus", "feedforward", "one_step", "one_step+res", "mpc", "mfac",
                "pid", "oracle")  # fmt: skip
@@ -40,22 +39,8 @@ OTHERS = ("paper", "feedforward", *PEERS)
 PEER_GOAL = {"noise0": 0.3, "noise1": 0.7, "noise5": None}
 
 
-def merge(paths: list[Path], key: str = "steady_rmse") -> dict[tuple[str, str, str], list[Any]]:
-    """(condition, plant, controller) -> the cells' ``key`` (steady RMSE, or
-    ``recovery_steps``: None where the error never came back) of each seed."""
-    cells: dict[tuple[str, str, int, str], Any] = {}
-    for path in paths:
-        for c in json.loads(path.read_text())["cells"]:
-            if key == "steady_rmse" or c["condition"] == "change":  # a failed run: None
-                cells[(c["plant"], c["condition"], c["seed"], c["controller"])] = c.get(key)
-    out: dict[tuple[str, str, str], list[Any]] = defaultdict(list)
-    for (plant, cond, _, ctrl), value in cells.items():  # in the files' order
-        out[(cond, plant, ctrl)].append(value)
-    return out
-
-
-def _change(acc: dict, paths: list[Path], plants: list[str]) -> None:
-    rec = merge(paths, "recovery_steps")
+def _change(acc: dict, cells: list[dict[str, Any]], plants: list[str]) -> None:
+    rec = by_law(cells, "recovery_steps")
     print(
         "\n### change: plus / paper (≤ 1.05), and the steps until the error is back within "
         "2 × its pre-change steady RMSE (worst over seeds; goal for plus ≤ 30)"
@@ -77,7 +62,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("results", nargs="+", type=Path)
     args = ap.parse_args(argv)
-    acc = merge(args.results)
+    cells = merged_cells(args.results)
+    acc = by_law(cells)
     plants = list(dict.fromkeys(plant for _, plant, _ in acc))
     conds = [c for c in PEER_GOAL if any(k[0] == c for k in acc)]
     shown = [*conds, *(["change"] if any(k[0] == "change" for k in acc) else [])]
@@ -111,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"{f' (≤ {goal:g})' if goal else ''} | {peer} | {m['plus'] / m[other]:.3g} | "
                   f"{other} | {m['plus'] / m['paper']:.3g} |")  # fmt: skip
     if "change" in shown:
-        _change(acc, args.results, plants)
+        _change(acc, cells, plants)
     return 0
 
 

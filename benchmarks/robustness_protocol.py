@@ -30,7 +30,10 @@ Used by ``benchmarks/robustness.py``; every cell goes through :func:`iddc.run_ce
 
 from __future__ import annotations
 
+import json
+from collections import defaultdict
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -43,6 +46,8 @@ __all__ = [
     "CONDITIONS",
     "MPC_HORIZONS",
     "ROBUST_CONTROLLERS",
+    "by_law",
+    "merged_cells",
     "robustness",
     "tune_mpc",
 ]
@@ -232,11 +237,8 @@ def robustness(
 
 
 def _tables(cells: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, float]]]:
-    acc: dict[tuple[str, str, str], list[float]] = {}
-    for c in cells:
-        acc.setdefault((c["condition"], c["plant"], c["controller"]), []).append(c["steady_rmse"])
     out: dict[str, dict[str, dict[str, float]]] = {}
-    for (cond, plant, ctrl), vals in acc.items():
+    for (cond, plant, ctrl), vals in by_law(cells).items():
         out.setdefault(cond, {}).setdefault(plant, {})[ctrl] = float(np.mean(vals))
     return out
 
@@ -254,4 +256,26 @@ def goal_check(tables: dict[str, Any]) -> dict[str, dict[str, Any]]:
             "plus_vs_oracle": row["plus"] / max(row["oracle"], 1e-300),
             "paper_vs_feedforward": row["paper"] / row["feedforward"],
         }
+    return out
+
+
+def merged_cells(paths: Sequence[Path]) -> list[dict[str, Any]]:
+    """The cells of several JSON results of :func:`robustness` (several processes of
+    some plants each, or some controllers run again), in the files' order; a later
+    file's cell replaces an earlier one of the same plant, condition, seed and
+    controller."""
+    merged: dict[tuple[str, str, int, str], dict[str, Any]] = {}
+    for path in paths:
+        for c in json.loads(Path(path).read_text())["cells"]:
+            merged[(c["plant"], c["condition"], c["seed"], c["controller"])] = c
+    return list(merged.values())
+
+
+def by_law(cells: list[dict[str, Any]], key: str = "steady_rmse") -> dict[tuple, list[Any]]:
+    """(condition, plant, controller) -> the cells' ``key`` of each seed (``recovery_steps``
+    of the change condition: None where the error never came back or the run failed)."""
+    out: dict[tuple[str, str, str], list[Any]] = defaultdict(list)
+    for c in cells:
+        if key == "steady_rmse" or c["condition"] == "change":
+            out[(c["condition"], c["plant"], c["controller"])].append(c.get(key))
     return out
