@@ -32,15 +32,16 @@ def test_steady_gain_solves_the_scalar_riccati_equation():
     assert float(steady_gain(jnp.asarray(0.0), jnp.asarray(1.0))) == 0.0  # no drift
 
 
-def _run(z: np.ndarray, *, memory: float, prior=None):
+def _run(z: np.ndarray, *, memory: float, prior=None, trend=False, relative=True, pred=False):
     z = jnp.asarray(z)
     ok = jnp.ones(z.shape[1:], bool)
 
     def body(est, zk):
-        est = estimator_update(est, zk, ok, memory=jnp.asarray(memory))
-        return est, (est.d, est.gain)
+        est = estimator_update(est, zk, ok, memory=jnp.asarray(memory), relative=relative)
+        return est, (est.prediction if pred else est.d, est.gain)
 
-    init = estimator_init(z[0], None if prior is None else jnp.full(z.shape[1:], prior))
+    var = None if prior is None else jnp.full(z.shape[1:], prior)
+    init = estimator_init(z[0], var, trend=trend, relative=relative)
     _, (d, gain) = jax.lax.scan(body, init, z)
     return np.asarray(d), np.asarray(gain)
 
@@ -85,11 +86,50 @@ def test_white_noise_on_a_constant_bias_is_averaged_by_the_slowest_gain():
 def test_a_known_noise_variance_starts_the_filter_slow_and_data_speed_it_up():
     """With R₀ = 0.04 known, a residual that jumps to 1 is first trusted little (the
     slowest gains' innovation variances are the least), then, as the jump stays,
-    ever more: the filter has the new bias within ten steps."""
+    ever more: the filter has the new bias to 1 % within twelve steps."""
     d, gain = _run(np.full((60, 2, 1), 1.0), memory=50.0, prior=0.04)
     assert gain[0, 0, 0] == pytest.approx(1 / 50)
     assert d[0, 0, 0] == pytest.approx(1 / 50)
-    assert gain[2, 0, 0] >= 0.25 and abs(d[12, 0, 0] - 1.0) < 1e-3
+    assert gain[3, 0, 0] >= 0.25 and abs(d[12, 0, 0] - 1.0) < 1e-2
+
+
+def test_the_trend_members_predict_a_ramp_exactly_and_the_level_filter_lags_it():
+    """z(k) = 0.3 + 0.01 k without noise: the local-level bank's best prediction of
+    the next sample is the last one (K = 1), a lag of one step's drift, 0.01; with
+    the trend members the chosen α–β filter predicts it exactly (the critically
+    damped filter's steady error for a ramp is 0)."""
+    z = 0.3 + 0.01 * np.arange(300.0)[:, None, None]
+    p_level, gain = _run(z, memory=50.0, pred=True)
+    assert gain[-1, 0, 0] == 1.0 and (z[-1] - p_level[-2]).item() == pytest.approx(0.01)
+    p_trend, _ = _run(z, memory=50.0, trend=True, pred=True)
+    assert abs((z[-1] - p_trend[-2]).item()) < 1e-12
+
+
+def test_with_trend_members_white_noise_still_chooses_the_slowest_level_gain():
+    """Constant bias + white noise: every trend member's white-noise innovation
+    variance is above the slow level members', so the bank with them chooses as
+    the bank without them (K = 1/128 at a memory of 1,000)."""
+    rng = np.random.default_rng(2)
+    z = 0.5 + rng.normal(0, 0.1, (20_000, 4, 1))
+    _, gain = _run(z, memory=1000.0, trend=True)
+    assert np.median(gain[5000:]) == 1 / 128
+
+
+def test_a_start_up_transient_does_not_hold_the_gain_down():
+    """A decaying oscillation of amplitude 1 (the start of a closed loop), then a
+    smooth signal 10⁴ times smaller: ranked by relative innovations the bank has
+    K = 1 (the best predictor of a smooth signal) at the end of 300 steps; ranked by
+    absolute ones (the MPC's statistics), the transient's tail in the 50-step mean
+    still chooses the slowest gain and the prediction lags by ~100 times the
+    signal."""
+    k = np.arange(300.0)[:, None, None]
+    z = np.exp(-k / 5) * np.cos(2.5 * k) + 1e-4 * np.sin(2 * np.pi * k / 40)
+    d, gain = _run(z, memory=50.0, pred=True)
+    assert np.all(gain[-50:] == 1.0)
+    assert np.sqrt(np.mean((z[201:] - d[200:-1]) ** 2)) < 2e-5  # ≈ the one-step change
+    d_abs, gain_abs = _run(z, memory=50.0, relative=False, pred=True)
+    assert np.all(gain_abs[-50:] == 1 / 50)
+    assert np.sqrt(np.mean((z[201:] - d_abs[200:-1]) ** 2)) > 1e-3
 
 
 @functools.cache  # one plant object per offset: its compiled programs are shared
@@ -119,7 +159,7 @@ def test_the_closed_loop_removes_a_constant_model_error(feedback):
     ("kw", "match"),
     [
         ({"compensation": "kalmann"},
-         r"compensation must be one of \[None, 'residual', 'kalman'\]; got 'kalmann'"),
+         r"compensation must be one of \[None, 'residual', 'kalman', 'trend'\]; got 'kalmann'"),
         ({"compensation": "kalman", "memory": 1.0},
          r"memory must be a real number in \(1, inf\); got 1\.0"),
         ({"compensation": "kalman", "noise_std": -0.1}, "noise_std must be None or finite"),
@@ -129,3 +169,27 @@ def test_the_closed_loop_removes_a_constant_model_error(feedback):
 def test_bad_estimator_options_are_refused(kw, match):
     with pytest.raises(ParameterError, match=match):
         iddc.IDDOTTC(_offset_plant(0.0), **kw)
+
+
+@functools.cache
+def _sine_error_plant(a: float) -> Plant:
+    return Plant.from_local(
+        Graph.ring(4), lambda y, phi, u: 0.5 * y + 0.1 * phi.sum(1) + u + a * jnp.sin(y),
+        n=1, m=1, u_bounds=(-3, 3), check=False,
+    )  # fmt: skip
+
+
+def test_the_trend_filter_follows_a_model_error_that_drifts_with_the_state():
+    """The model misses 0.2 sin(y): along a sine reference the model error drifts
+    smoothly. The trend filter predicts the drift, the level filter lags it; the
+    steady RMSE is measured 0.0377 and 0.0133 (float64)."""
+    model, plant = _sine_error_plant(0.0), _sine_error_plant(0.2)
+    ref = iddc.reference.sine(200, 4, 1, amplitude=0.5, period=30.0)
+    rmse = {}
+    for comp in ("kalman", "trend"):
+        ctrl = iddc.IDDOTTC(model, c=-0.3, feedback="measured", compensation=comp,
+                            dtype=jnp.float64)  # fmt: skip
+        rmse[comp] = iddc.simulate(plant, ctrl, ref, 200).metrics(skip=100)["overall"][
+            "steady_rmse"
+        ]
+    assert rmse["trend"] < 0.5 * rmse["kalman"]

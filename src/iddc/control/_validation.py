@@ -221,7 +221,7 @@ IDDOTTC: dict[str, Constraint] = {
     "iterations": SHARED["iterations"],
     "rcond": Real(0.0, 1.0),
     "norm_iterations": Integer(min=1),
-    "compensation": OneOf((None, "residual", "kalman")),
+    "compensation": OneOf((None, "residual", "kalman", "trend")),
     "residual_filter": SHARED["residual_filter"],
     "memory": SHARED["memory"],
     "adaptation": OneOf((None, *ADAPTATIONS)),

@@ -330,7 +330,8 @@ class MPC(Controller):
             u=plan[0],
             prediction=y0,
             y_filtered=y0,
-            estimator=estimator_init(y0, self._prior_var.astype(y0.dtype), weight),
+            estimator=estimator_init(y0, self._prior_var.astype(y0.dtype), weight,
+                                     relative=False),
             bias=jnp.zeros_like(y0),
             cost=jnp.zeros((n_agents,), ref.dtype),
             started=jnp.zeros((), bool),
@@ -356,7 +357,8 @@ class MPC(Controller):
                 est = state.estimator._replace(d=d, gain=jnp.ones_like(d))
             else:
                 est = estimator_update(state.estimator, y - state.prediction, fresh,
-                                       memory=self.memory.astype(dtype))  # fmt: skip
+                                       memory=self.memory.astype(dtype),
+                                       relative=False)  # fmt: skip
             forecast = state.prediction + est.d
             y0 = jnp.where(state.started, forecast, y)
             a = self.bias_filter.astype(dtype)  # d̄ = a d̄ + (1 − a) d̂, held where invalid

@@ -57,7 +57,10 @@ def compensate(
     (:mod:`iddc.control._estimator`) on ``z(k) = y(k) − f̂(x(k−1))``; its filtered output
     ``ỹ(k) = f̂(x(k−1)) + d̂(k)`` replaces y(k) as the law's feedback and in (49) (a
     lost sample: the prediction with d̂(k−1)); E(k) and the regressors stay
-    measured, as in the paper. At k = 0 nothing is estimated.
+    measured, as in the paper. ``"trend"``: the same filter with the bank's
+    local-linear-trend members, and the bias predicted for the next sample,
+    ``d̂(k) + b̂(k)``, as the one (32) is solved against. At k = 0 nothing is
+    estimated.
     """
     residual, y_law = residual_prev, y
     if kind == "residual":
@@ -65,11 +68,12 @@ def compensate(
             k >= 1, filtered_residual(y, f_prev, residual_prev, valid, residual_filter),
             residual_prev,
         )  # fmt: skip
-    elif kind == "kalman":
+    elif kind in ("kalman", "trend"):
         ok = jnp.broadcast_to((valid & (k >= 1))[:, None], y.shape)
         estimator = estimator_update(estimator, y - f_prev, ok, memory=memory)
-        residual = jnp.where(k >= 1, estimator.d, residual_prev)
-        y_law = jnp.where(k >= 1, f_prev + residual, y)
+        # the bias of y(k+1) − f̂(x(k)): d̂(k), with a trend d̂(k) + b̂(k)
+        residual = jnp.where(k >= 1, estimator.prediction, residual_prev)
+        y_law = jnp.where(k >= 1, f_prev + estimator.d, y)
     if kind is not None:  # the prediction with the estimate of k − 1
         y_hat = jnp.where(k >= 1, f_prev + residual_prev, y)
     return Compensated(y_hat, y_law, residual, estimator)
