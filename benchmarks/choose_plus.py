@@ -32,6 +32,10 @@ CANDIDATES: dict[str, dict[str, Any]] = {
     "kalman_measured_m25": {"feedback": "measured", "compensation": "kalman", "memory": 25.0},
     "kalman_measured_m100": {"feedback": "measured", "compensation": "kalman", "memory": 100.0},
     "kalman_measured_rls": {"feedback": "measured", "compensation": "kalman", "adaptation": "rls"},
+    "trend_measured": {"feedback": "measured", "compensation": "trend"},
+    "trend_measured_b3": {"feedback": "measured", "compensation": "trend", "beta": 3.0},
+    "trend_measured_b10": {"feedback": "measured", "compensation": "trend", "beta": 10.0},
+    "trend_measured_m25": {"feedback": "measured", "compensation": "trend", "memory": 25.0},
 }
 
 
@@ -43,7 +47,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--noise", default="0,0.01,0.05,change")
     ap.add_argument("--candidates", default=None, help=f"subset of {list(CANDIDATES)}")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--merge", type=Path, nargs="+", default=None,
+                    help="no run: the table of these result files' cells (a run split "
+                         "by plants or candidates; every cell depends only on its plant, "
+                         "noise, seed and candidate)")  # fmt: skip
     args = ap.parse_args(argv)
+    if args.merge:
+        merged: dict[tuple[str, str, int], dict[str, Any]] = {}
+        for path in args.merge:
+            for cell in json.loads(path.read_text())["cells"]:
+                merged.setdefault((cell["plant"], cell["noise"], cell["seed"]), {}).update(cell)
+        cells = list(merged.values())
+        keys = ("plant", "noise", "seed")
+        labels = [k for k in CANDIDATES if all(k in c for c in cells)]
+        _report([{k: c[k] for k in (*keys, *labels)} for c in cells], labels)
+        return 0
 
     import jax
 
@@ -82,6 +100,17 @@ def main(argv: list[str] | None = None) -> int:
                       + ", ".join(f"{k} {v:.3g}" for k, v in row.items()),
                       file=sys.stderr, flush=True)  # fmt: skip
         jax.clear_caches()  # a new plant's programs are new: drop the old (memory maps)
+    worst = _report(cells, chosen)
+    print(f"({time.perf_counter() - t0:.0f} s)")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"cells": cells, "worst_ratio": worst,
+                                         "seeds": args.seeds, "steps": args.steps}, indent=1))
+    return 0
+
+
+def _report(cells: list[dict[str, Any]], chosen: list[str]) -> dict[str, float]:
+    """Print the mean table and each candidate's worst ratio; return the ratios."""
     table: dict[tuple[str, str], dict[str, Any]] = {}
     for cell in cells:
         key = (cell["plant"], cell["noise"])
@@ -97,12 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     worst = {lab: max(row[lab] / min(row.values()) for row in mean.values()) for lab in chosen}
     print("\nworst ratio to the best candidate over all cells: "
           + ", ".join(f"{k} {v:.2f}" for k, v in sorted(worst.items(), key=lambda kv: kv[1])))
-    print(f"({time.perf_counter() - t0:.0f} s)")
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"cells": cells, "worst_ratio": worst,
-                                         "seeds": args.seeds, "steps": args.steps}, indent=1))
-    return 0
+    return worst
 
 
 if __name__ == "__main__":

@@ -144,8 +144,8 @@ def test_presets_and_bad_options():
     assert (paper.feedback, paper.norm, paper.compensation, paper.adaptation) == (
         "predicted", "global", None, None)  # fmt: skip
     plus = IDDOTTC.plus(plant)
-    assert (plus.feedback, plus.compensation, plus.name) == ("measured", "kalman", "plus")
-    assert float(plus.memory) == 50.0
+    assert (plus.feedback, plus.compensation, plus.name) == ("measured", "trend", "plus")
+    assert float(plus.memory) == 50.0 and float(plus.beta) == 10.0
     with pytest.raises(ParameterError, match="compensation must be"):
         IDDOTTC(plant, compensation="bias")
     with pytest.raises(ParameterError, match="residual_filter must"):

@@ -126,7 +126,7 @@ class IDDOTTC(Controller):
         (dense SVD below), warm-started from the previous step's Ritz vector; 20
         steps are accurate to ~1e-6 from a cold start on random block-sparse
         matrices (60 power-iteration steps, the earlier method: ~3e-4).
-    compensation : {None, "residual", "kalman"}
+    compensation : {None, "residual", "kalman", "trend"}
         Beyond the paper: subtract the one-step model error from the target of (32)
         (:mod:`._compensation`). In the predicted timing the estimate of step k−1 is
         used (y(k) is not yet known); in measured timing that of k. ``"residual"``:
@@ -134,16 +134,18 @@ class IDDOTTC(Controller):
         ``"kalman"``: a bias Kalman filter whose gain follows the noise and drift
         it measures (:mod:`iddc.control._estimator`); the filtered output ỹ(k) then stands in
         for the measurement as the law's feedback and in (49) (E(k) and the
-        regressors stay measured).
+        regressors stay measured). ``"trend"``: the same filter whose bank also
+        holds drifting-bias (α–β) members, (32) solved against the bias it
+        predicts for k + 1.
     residual_filter : float in [0, 1)
         First-order filter of the residual (0: none), for noisy measurements.
     noise_std : float, array (N,) or (N, n), or None
-        ``"kalman"`` only: the sensor noise's standard deviation, if known: the
-        filter starts from it (None: from the model's validation RMSE, if it has
+        With the bias filter only: the sensor noise's standard deviation, if
+        known: the filter starts from it (None: from the model's validation RMSE, if it has
         one) and then follows the noise it measures.
     memory : float > 1, default 50
-        ``"kalman"`` only: the window, in steps, of the noise statistics, and the
-        inverse of the least gain.
+        With the bias filter only: the window, in steps, of the noise
+        statistics, and the inverse of the least gain.
     adaptation : {None, "rls", "sgd"}
         Beyond the paper: update the model online from closed-loop data
         (:mod:`iddc.control._adaptation`); needs a learned :class:`iddc.model.Model`.
@@ -276,23 +278,25 @@ class IDDOTTC(Controller):
 
     @classmethod
     def plus(cls, model: AgentMap, **overrides: Any) -> IDDOTTC:
-        """The recommended law: the paper's, with measured feedback and the
-        noise-aware, offset-free bias filter (``compensation="kalman"``, memory 50
-        steps, :mod:`iddc.control._estimator`): the model error's bias is removed, the sample's
-        noise is kept out of the input as far as the data say it is noise.
+        """The recommended law: the paper's, with measured feedback, the noise-aware,
+        offset-free bias filter with drifting-bias members (``compensation="trend"``,
+        memory 50 steps, :mod:`iddc.control._estimator`) and a fast contraction
+        (β = 10, ‖Ǧ‖ ≤ 1/11): the model error's bias and its drift are removed, the
+        sample's noise is kept out of the input as far as the data say it is noise.
 
         Chosen by ``benchmarks/choose_plus.py`` (every suite plant × noise 0, 1,
-        5 % of the reference range, and a plant change at 1 % × 2 seeds; the table
+        5 % of the reference's range, and a plant change at 1 % × 2 seeds; the table
         is in ``benchmarks/results/choose_plus.md``) as the candidate whose worst
-        ratio to the best candidate of each cell is least (1.59, against 1.82 for
-        memory 25, 2.19 for 100, 4.43 for the earlier preset, a residual filtered at
-        0.8, and 39.6 for :meth:`paper`). Against the paper's law it is 3.4–25×
-        better without noise and 1.3–3.7× after the plant change, and within 7 %
-        of it at 1 and 5 % noise (better on most plants); the earlier preset was
-        up to 3.5× worse than the paper under noise.
+        ratio to the best candidate of each cell is least: 1.16, against 1.66 for
+        the trend filter at memory 25 and β = 0.5, 1.76 at β = 3, 2.70 at β = 0.5,
+        4.88 for the level-only filter (the earlier preset) and 272 for
+        :meth:`paper`. Against the level-only preset, per plant: 0.98–4.9× better
+        without noise, 0.90–1.15× at 1 %, 1.01–1.09× at 5 % and 1.09–1.22× after
+        the plant change; against :meth:`paper` 0.004–0.18× without noise and
+        0.35–1.17× under noise (worst: ``ring4_siso`` at 1 %).
         """
-        kwargs: dict[str, Any] = {"feedback": "measured", "norm": "global",
-                                  "compensation": "kalman", "label": "plus"}  # fmt: skip
+        kwargs: dict[str, Any] = {"feedback": "measured", "norm": "global", "beta": 10.0,
+                                  "compensation": "trend", "label": "plus"}  # fmt: skip
         kwargs.update(overrides)
         return cls(model, **kwargs)
 
@@ -334,7 +338,8 @@ class IDDOTTC(Controller):
             g_prev=zeros_g, g_prev2=zeros_g, g_check=zeros_g,
             norm_vector=jnp.ones((n_agents, n), self.dtype),
             residual=jnp.zeros_like(y0),
-            estimator=estimator_init(y0, self._prior_var, prior_weight),
+            estimator=estimator_init(y0, self._prior_var, prior_weight,
+                                     trend=self.compensation == "trend"),
             u_star_prev=u_star[0], adapt=adapt_init(self.adaptation, self.model),
             diagnostics=IDDOTTCDiagnostics.initial(y0),
             past=history_init(self.model, y0, self.dtype),
@@ -467,7 +472,7 @@ class IDDOTTC(Controller):
             "saturated": diag.saturated,
             "y_hat": diag.y_hat,
         }
-        if self.compensation == "kalman":
+        if self.compensation in ("kalman", "trend"):
             out["kalman_gain"] = state.estimator.gain  # (N, n) K of the bias filter
         if self.record_matrices:
             out.update(gain=state.b_prev, g_check=state.g_check, g_hat_prev=state.g_prev)
