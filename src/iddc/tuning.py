@@ -26,7 +26,7 @@ kind            space (the defaults are always trial 0)
 ``mfac``        rho ∈ [0.05, 1], lam ∈ [0.01, 10] (log), eta ∈ [0.1, 2],
                 mu ∈ [0.1, 10] (log)
 ``pid``         kp ∈ [0.02, 2] (log), ki ∈ [0.01, 1] (log), kd ∈ [0, 0.5]
-``iddottc``     beta ∈ [0.1, 3] (log), |c| ∈ [0.05, 0.95] with the sign of
+``iddottc``     beta ∈ [0.1, 30] (log), |c| ∈ [0.05, 0.95] with the sign of
                 the given (or suggested) c
 ``one_step``    residual_filter ∈ [0, 0.95] (with residual compensation on)
 ``mpc``         r_du ∈ [1e-4, 1] (log), memory ∈ [10, 300] (log),
@@ -73,7 +73,7 @@ SPACES: dict[str, dict[str, tuple[float, float, str]]] = {
         "eta": (0.1, 2.0, "lin"), "mu": (0.1, 10.0, "log"),
     },
     "pid": {"kp": (0.02, 2.0, "log"), "ki": (0.01, 1.0, "log"), "kd": (0.0, 0.5, "lin")},
-    "iddottc": {"beta": (0.1, 3.0, "log"), "c": (0.05, 0.95, "log")},
+    "iddottc": {"beta": (0.1, 30.0, "log"), "c": (0.05, 0.95, "log")},
     "one_step": {"residual_filter": (0.0, 0.95, "lin")},
     "mpc": {
         "r_du": (1e-4, 1.0, "log"), "memory": (10.0, 300.0, "log"),
