@@ -105,6 +105,25 @@ def test_the_trend_members_predict_a_ramp_exactly_and_the_level_filter_lags_it()
     assert abs((z[-1] - p_trend[-2]).item()) < 1e-12
 
 
+def test_a_lost_sample_moves_the_trend_on_and_keeps_the_level_filter():
+    """Samples 100–102 of the ramp lost: the trend filter's time update carries its
+    level on by the slope, so the prediction after the gap is still exact; a level
+    filter (no slope) keeps its estimate, as before."""
+    z = 0.3 + 0.01 * np.arange(200.0)[:, None, None]
+    ok = np.ones(z.shape, bool)
+    ok[100:103] = False
+    for trend in (True, False):
+        est = estimator_init(jnp.asarray(z[0]), trend=trend)
+        preds = []
+        for zk, vk in zip(z, ok, strict=True):
+            est = estimator_update(est, jnp.asarray(zk), jnp.asarray(vk), memory=jnp.asarray(50.0))
+            preds.append(float(est.prediction[0, 0]))
+        if trend:
+            assert abs(preds[102] - z[103, 0, 0]) < 1e-12  # predicted across the gap
+        else:
+            assert preds[100] == preds[102] == preds[99]  # held
+
+
 def test_with_trend_members_white_noise_still_chooses_the_slowest_level_gain():
     """Constant bias + white noise: every trend member's white-noise innovation
     variance is above the slow level members', so the bank with them chooses as

@@ -222,7 +222,8 @@ def estimator_update(
     relative: bool = True,
 ) -> EstimatorState:
     """One step of the filter with the model error ``z`` (N, n), used where ``valid``
-    (N, n) (elsewhere the state is kept).
+    (N, n) (elsewhere only the time update: each level moves on by its slope, the
+    statistics are kept).
 
     ``relative=False`` (the MPC's disturbance model, measured and tuned so): the
     members ranked by their absolute squared innovations, the prior fading with the
@@ -262,9 +263,9 @@ def estimator_update(
     # chosen member's (0 for a level member)
     slope = jnp.take_along_axis(bank_b, best[None], axis=0)[0]
     return EstimatorState(
-        d=jnp.where(valid, est.prediction + gain * (z - est.prediction), est.d),
+        d=jnp.where(valid, est.prediction + gain * (z - est.prediction), est.prediction),
         slope=jnp.where(valid, slope, est.slope),
-        bank_d=jnp.where(valid[None], pred + a_m * nu, est.bank_d),
+        bank_d=jnp.where(valid[None], pred + a_m * nu, pred),
         bank_b=bank_b,
         bank_s=bank_s,
         prior_s=prior_s,
