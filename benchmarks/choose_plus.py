@@ -36,6 +36,9 @@ CANDIDATES: dict[str, dict[str, Any]] = {
     "trend_measured_b3": {"feedback": "measured", "compensation": "trend", "beta": 3.0},
     "trend_measured_b10": {"feedback": "measured", "compensation": "trend", "beta": 10.0},
     "trend_measured_m25": {"feedback": "measured", "compensation": "trend", "memory": 25.0},
+    "trend_measured_b2": {"feedback": "measured", "compensation": "trend", "beta": 2.0},
+    "trend_measured_m25_b3": {"feedback": "measured", "compensation": "trend", "memory": 25.0,
+                              "beta": 3.0},
 }
 
 
@@ -51,12 +54,20 @@ def main(argv: list[str] | None = None) -> int:
                     help="no run: the table of these result files' cells (a run split "
                          "by plants or candidates; every cell depends only on its plant, "
                          "noise, seed and candidate)")  # fmt: skip
+    ap.add_argument("--literature", type=Path, nargs="+", default=None,
+                    help="with --merge: also these results of benchmarks/literature.py "
+                         "--plus-candidates (the MFAC book's plants, a cell per model)")
     args = ap.parse_args(argv)
     if args.merge:
         merged: dict[tuple[str, str, int], dict[str, Any]] = {}
         for path in args.merge:
             for cell in json.loads(path.read_text())["cells"]:
                 merged.setdefault((cell["plant"], cell["noise"], cell["seed"]), {}).update(cell)
+        for path in args.literature or []:  # noise-free; the model's lags name the cell
+            for c in json.loads(path.read_text())["cells"]:
+                key = (c["plant"], f"0, lags {tuple(c['model'])}", c["seed"])
+                row = merged.setdefault(key, {"plant": key[0], "noise": key[1], "seed": key[2]})
+                row[c["controller"]] = c.get("steady_rmse", float("inf"))
         cells = list(merged.values())
         keys = ("plant", "noise", "seed")
         labels = [k for k in CANDIDATES if all(k in c for c in cells)]

@@ -29,6 +29,11 @@ listings plot e(k) = y_d(k) − y(k)), so none is reported.
 Usage::
 
     python benchmarks/literature.py [--seeds 3] [--quick] [--no-mpc] [--json PATH] [--md PATH]
+    python benchmarks/literature.py --plus-candidates NAMES --json PATH   # for choose_plus.py
+
+``--plus-candidates`` runs only the named IDDOTTC combinations of
+``benchmarks/choose_plus.py`` on Examples 4.1 and 4.2 (5.2's relative degree of 2 is
+beyond every one-step law), for ``choose_plus.py --merge ... --literature PATH``.
 """
 
 from __future__ import annotations
@@ -130,8 +135,12 @@ def literature(
     tune_trials: int = 16,
     mpc: bool = True,
     log: Callable[[str], None] = lambda msg: None,
+    laws: dict[str, tuple[str, dict[str, Any]]] | None = None,
+    free: bool = True,
 ) -> dict[str, Any]:
-    """Run the benchmark; returns ``{"cells": [...], "config": {...}}`` (JSON-ready)."""
+    """Run the benchmark; returns ``{"cells": [...], "config": {...}}`` (JSON-ready).
+    ``laws``: the model-based laws (default :data:`MODEL_LAWS`); ``free``: also the
+    model-free ones (the book's MFAC, MFAC and PID tuned)."""
     import jax
 
     from iddc.tuning import tune
@@ -143,6 +152,14 @@ def literature(
         plant = benchmarks.make(name)
         ref = benchmarks.default_reference(name, steps)
         t0 = time.perf_counter()
+        model_laws = MODEL_LAWS if laws is None else laws
+        laws_run = [lb for lb in model_laws if mpc or not lb.startswith("mpc")]
+        if not free:
+            for seed in range(seeds):
+                _model_cells(cells, name, seed, steps, epochs, mod.LAGS, model_laws, laws_run,
+                             plant, ref, log)  # fmt: skip
+            jax.clear_caches()
+            continue
         # MFAC tuned from the book's algorithm (its reset rule, Φ̂(1), norm) and its first
         # run's step sizes (trial 0), so tuning can only improve on the listing
         book0 = next(iter(mod.BOOK_MFAC.values()))
@@ -151,39 +168,19 @@ def literature(
                  "pid": tune("pid", plant, ref, steps=steps, trials=tune_trials).best}  # fmt: skip
         log(f"{name}: tuned mfac {tuned['mfac']}, pid {tuned['pid']} "
             f"({time.perf_counter() - t0:.0f} s)")  # fmt: skip
-        free = [(f"mfac_book[{run}]", ControllerSpec(kind="mfac", label=_label(f"book_{run}"),
-                                                     **opts), None)
-                for run, opts in mod.BOOK_MFAC.items()]  # fmt: skip
-        free += [(f"{k}_tuned", ControllerSpec(kind=k, label=f"{k}_tuned"), tuned[k])
+        free_laws = [(f"mfac_book[{run}]", ControllerSpec(kind="mfac",
+                                                          label=_label(f"book_{run}"), **opts),
+                      None) for run, opts in mod.BOOK_MFAC.items()]  # fmt: skip
+        free_laws += [(f"{k}_tuned", ControllerSpec(kind=k, label=f"{k}_tuned"), tuned[k])
                  for k in ("mfac", "pid")]  # fmt: skip
-        laws = [lb for lb in MODEL_LAWS if mpc or not lb.startswith("mpc")]
         for seed in range(seeds):
-            for label, spec, opts in free:
+            for label, spec, opts in free_laws:
                 cfg = _config(name, seed, steps, epochs, (1, 1), [spec])
                 out = _one(cfg, spec, plant, ref, None, opts)
                 cells.append({"plant": name, "seed": seed, "controller": label, "model": None,
                               **out})  # fmt: skip
-            for lags in ((1, 1), mod.LAGS):
-                specs = [ControllerSpec(kind=MODEL_LAWS[lb][0], label=lb, **MODEL_LAWS[lb][1])
-                         for lb in laws]  # fmt: skip
-                cfg = _config(name, seed, steps, epochs, lags, specs)
-                t0 = time.perf_counter()
-                data = record_data(cfg, plant)
-                try:
-                    model = fit_model(cfg, data)
-                except Exception as exc:  # NARX fitting not available
-                    err = f"{type(exc).__name__}: {str(exc)[:200]}"
-                    cells += [{"plant": name, "seed": seed, "controller": lb, "model": list(lags),
-                               "status": "ERROR", "error": err} for lb in laws]  # fmt: skip
-                    continue
-                fit_s = time.perf_counter() - t0
-                for lb, spec in zip(laws, specs, strict=True):
-                    cells.append({"plant": name, "seed": seed, "controller": lb,
-                                  "model": list(lags), "data_steps": DATA[name][0],
-                                  **_one(cfg, spec, plant, ref, model, None)})  # fmt: skip
-                log(f"{name} seed {seed} lags {lags} (fit {fit_s:.0f} s): " + ", ".join(
-                    f"{c['controller']} {c.get('steady_rmse', float('nan')):.3g}"
-                    for c in cells[-len(laws):]))  # fmt: skip
+            _model_cells(cells, name, seed, steps, epochs, mod.LAGS, model_laws, laws_run,
+                         plant, ref, log)  # fmt: skip
             log(f"{name} seed {seed}: " + ", ".join(
                 f"{c['controller']} {c.get('steady_rmse', float('nan')):.3g}"
                 for c in cells if c["plant"] == name and c["seed"] == seed
@@ -193,6 +190,34 @@ def literature(
         "plants": list(plants), "seeds": seeds, "epochs": epochs, "tune_trials": tune_trials,
         "mpc": mpc, "data": {p: {"steps": DATA[p][0], "amplitude": DATA[p][1]} for p in plants},
         "horizon": {p: _module(p).INFO.steps for p in plants}}}  # fmt: skip
+
+
+def _model_cells(cells: list[dict[str, Any]], name: str, seed: int, steps: int, epochs: int,
+                 lags_narx: tuple[int, int], model_laws: dict[str, tuple[str, dict[str, Any]]],
+                 laws: list[str], plant: Any, ref: np.ndarray,
+                 log: Callable[[str], None]) -> None:  # fmt: skip
+    """The model-based laws of one plant and seed, on a first-order and a NARX model."""
+    for lags in ((1, 1), lags_narx):
+        specs = [ControllerSpec(kind=model_laws[lb][0], label=_label(lb), **model_laws[lb][1])
+                 for lb in laws]  # fmt: skip
+        cfg = _config(name, seed, steps, epochs, lags, specs)
+        t0 = time.perf_counter()
+        data = record_data(cfg, plant)
+        try:
+            model = fit_model(cfg, data)
+        except Exception as exc:  # NARX fitting not available
+            err = f"{type(exc).__name__}: {str(exc)[:200]}"
+            cells += [{"plant": name, "seed": seed, "controller": lb, "model": list(lags),
+                       "status": "ERROR", "error": err} for lb in laws]  # fmt: skip
+            continue
+        fit_s = time.perf_counter() - t0
+        for lb, spec in zip(laws, specs, strict=True):
+            cells.append({"plant": name, "seed": seed, "controller": lb,
+                          "model": list(lags), "data_steps": DATA[name][0],
+                          **_one(cfg, spec, plant, ref, model, None)})  # fmt: skip
+        log(f"{name} seed {seed} lags {lags} (fit {fit_s:.0f} s): " + ", ".join(
+            f"{c['controller']} {c.get('steady_rmse', float('nan')):.3g}"
+            for c in cells[-len(laws):]))  # fmt: skip
 
 
 def _row_name(cell: dict[str, Any]) -> str:
@@ -313,7 +338,31 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--md", type=Path, default=None, help="write the Markdown table")
     ap.add_argument("--render", type=Path, default=None,
                     help="only render the Markdown of a saved --json result")  # fmt: skip
+    ap.add_argument("--plus-candidates", default=None,
+                    help="comma-separated candidates of benchmarks/choose_plus.py: run only "
+                         "these IDDOTTC combinations (no model-free laws, no MPC) and print "
+                         "their mean steady RMSE per plant and model")  # fmt: skip
     args = ap.parse_args(argv)
+    if args.plus_candidates:
+        from choose_plus import CANDIDATES
+
+        names = args.plus_candidates.split(",")
+        bad = [c for c in names if c not in CANDIDATES]
+        if bad:
+            ap.error(f"unknown candidates {bad}; valid: {list(CANDIDATES)}")
+        res = literature(plants=[p for p in args.plants if p != "mfac_book_5_2"],
+                         seeds=args.seeds, epochs=args.epochs, free=False,
+                         laws={c: ("iddottc", CANDIDATES[c]) for c in names},
+                         log=lambda m: print(m, flush=True))  # fmt: skip
+        means: dict[tuple[str, str, str], list[float]] = {}
+        for c in res["cells"]:
+            key = (c["plant"], str(tuple(c["model"])), c["controller"])
+            means.setdefault(key, []).append(c.get("steady_rmse", float("nan")))
+        for key, vals in sorted(means.items()):
+            print(*key, f"{np.mean(vals):.4g}")
+        if args.json is not None:
+            args.json.write_text(json.dumps(res, indent=1, default=str))
+        return
     if args.render is not None:
         res = json.loads(args.render.read_text())
         text = markdown(res) + f"\nWall time {res['config'].get('wall_s', 0):.0f} s.\n"

@@ -145,7 +145,7 @@ def test_presets_and_bad_options():
         "predicted", "global", None, None)  # fmt: skip
     plus = IDDOTTC.plus(plant)
     assert (plus.feedback, plus.compensation, plus.name) == ("measured", "trend", "plus")
-    assert float(plus.memory) == 50.0 and float(plus.beta) == 10.0
+    assert float(plus.memory) == 25.0 and float(plus.beta) == 3.0
     with pytest.raises(ParameterError, match="compensation must be"):
         IDDOTTC(plant, compensation="bias")
     with pytest.raises(ParameterError, match="residual_filter must"):

@@ -280,23 +280,21 @@ class IDDOTTC(Controller):
     def plus(cls, model: AgentMap, **overrides: Any) -> IDDOTTC:
         """The recommended law: the paper's, with measured feedback, the noise-aware,
         offset-free bias filter with drifting-bias members (``compensation="trend"``,
-        memory 50 steps, :mod:`iddc.control._estimator`) and a fast contraction
-        (β = 10, ‖Ǧ‖ ≤ 1/11): the model error's bias and its drift are removed, the
+        memory 25 steps, :mod:`iddc.control._estimator`) and a faster contraction
+        (β = 3, ‖Ǧ‖ ≤ 1/4): the model error's bias and its drift are removed, the
         sample's noise is kept out of the input as far as the data say it is noise.
 
-        Chosen by ``benchmarks/choose_plus.py`` (every suite plant × noise 0, 1,
-        5 % of the reference's range, and a plant change at 1 % × 2 seeds; the table
-        is in ``benchmarks/results/choose_plus.md``) as the candidate whose worst
-        ratio to the best candidate of each cell is least: 1.16, against 1.66 for
-        the trend filter at memory 25 and β = 0.5, 1.76 at β = 3, 2.70 at β = 0.5,
-        4.88 for the level-only filter (the earlier preset) and 272 for
-        :meth:`paper`. Against the level-only preset, per plant: 0.98–4.9× better
-        without noise, 0.90–1.15× at 1 %, 1.01–1.09× at 5 % and 1.09–1.22× after
-        the plant change; against :meth:`paper` 0.004–0.18× without noise and
-        0.35–1.17× under noise (worst: ``ring4_siso`` at 1 %).
+        Chosen by ``benchmarks/choose_plus.py`` over every suite plant × noise 0, 1,
+        5 % of the reference's range, and a plant change at 1 %, × 2 seeds, and the
+        MFAC book's Examples 4.1 and 4.2 on a first-order and a NARX model × 3 seeds
+        (the table is in ``benchmarks/results/choose_plus.md``), as the candidate
+        whose worst ratio to the best candidate of each cell is least: 1.53, against
+        1.66 at β = 0.5, 1.76 and 2.17 at memory 50 with β = 3 and 10, 4.88 for the
+        level-only filter (the earlier preset) and 272 for :meth:`paper`.
         """
-        kwargs: dict[str, Any] = {"feedback": "measured", "norm": "global", "beta": 10.0,
-                                  "compensation": "trend", "label": "plus"}  # fmt: skip
+        kwargs: dict[str, Any] = {"feedback": "measured", "norm": "global", "beta": 3.0,
+                                  "compensation": "trend", "memory": 25.0,
+                                  "label": "plus"}  # fmt: skip
         kwargs.update(overrides)
         return cls(model, **kwargs)
 
