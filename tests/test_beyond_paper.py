@@ -134,7 +134,7 @@ def test_plus_beats_paper_on_suite_plants(name, tmp_path_factory):
         plus = iddc.simulate(plant, IDDOTTC.plus(model, c=info.c), ref, 200, seed=seed)
         m_paper = paper.metrics()["overall"]["steady_rmse"]
         m_plus = plus.metrics()["overall"]["steady_rmse"]
-        # measured (seeds 0, 1): 0.51, 0.47 of paper on ring4_siso, 0.36, 0.30 on coupled_mimo
+        # measured (seeds 0, 1): 0.16, 0.17 of paper on ring4_siso, 0.18, 0.17 on coupled_mimo
         assert plus.ok and m_plus < 0.6 * m_paper, (seed, m_plus, m_paper)
 
 

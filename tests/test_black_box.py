@@ -50,9 +50,9 @@ def test_the_numpy_plant_records_the_jax_plants_data() -> None:
 
 def test_record_fit_and_iddottc_track_a_constant_reference() -> None:
     """The pipeline's stages on the NumPy plant, then IDDOTTC's closed loop (the
-    recommended ``plus``): the steady RMSE on y* = 0.5 is 3.3e-5 (measured, the same
-    as on the JAX plant; the paper's law leaves 0.123 with this 20-epoch model on
-    both); bound 1e-3, the initial error 0.5."""
+    recommended ``plus``): the steady RMSE on y* = 0.5 is 2.8e-8 (measured; 3.3e-5
+    with the level-only bias filter; the paper's law leaves 0.123 with this 20-epoch
+    model); bound 1e-3, the initial error 0.5."""
     plant = numpy_ring4()
     config = iddc.config.parse_config({
         "plant": {"name": "ring4_siso"}, "seed": 0, "steps": 60,
