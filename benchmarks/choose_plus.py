@@ -11,6 +11,12 @@ reference, steady RMSE of the true outputs. Every candidate runs on the same dat
 model and noise. Printed: the mean steady RMSE per plant and noise level, and per
 candidate the worst ratio to the best candidate over all cells (the criterion: the
 candidate whose worst ratio is smallest is ``plus``).
+
+The MFAC book's Examples 4.1 and 4.2 are cells of the protocol too (noise-free,
+time-varying, each on a first-order and a NARX model):
+``benchmarks/literature.py --plus-candidates NAMES --json PATH`` runs them, and
+``--merge RESULTS... --literature PATH...`` prints the table and the criterion over
+every cell without running anything.
 """
 
 from __future__ import annotations
