@@ -212,3 +212,26 @@ def test_the_trend_filter_follows_a_model_error_that_drifts_with_the_state():
             "steady_rmse"
         ]
     assert rmse["trend"] < 0.5 * rmse["kalman"]
+
+
+def test_with_lost_samples_the_trend_filter_stands_in_and_keeps_its_accuracy():
+    """The same plant with 10 % of the measurements lost at random (seeded): each lost
+    value is held and flagged by the runner, and the law uses its filtered estimate
+    ỹ(k) in its place, so the steady RMSE stays that of the loop without losses
+    (measured 0.0127 against 0.0133; with the held value as the regressor 0.0280)."""
+    model, plant = _sine_error_plant(0.0), _sine_error_plant(0.2)
+    ref = iddc.reference.sine(200, 4, 1, amplitude=0.5, period=30.0)
+    lost = np.random.default_rng(3).random((201, 4)) < 0.1
+
+    def fault(k, y):
+        y = np.array(y, float)
+        y[lost[k]] = np.nan
+        return y
+
+    ctrl = iddc.IDDOTTC(model, c=-0.3, feedback="measured", compensation="trend",
+                        dtype=jnp.float64)  # fmt: skip
+    clean = iddc.simulate(plant, ctrl, ref, 200).metrics(skip=100)["overall"]["steady_rmse"]
+    traj = iddc.simulate(plant, ctrl, ref, 200, measurement_fault=fault)
+    assert traj.ok and int(traj.held.sum()) == int(lost.sum())
+    assert traj.metrics(skip=100)["overall"]["steady_rmse"] < 1.1 * clean
+

@@ -134,7 +134,8 @@ class IDDOTTC(Controller):
         ``"kalman"``: a bias Kalman filter whose gain follows the noise and drift
         it measures (:mod:`iddc.control._estimator`); the filtered output ỹ(k) then stands in
         for the measurement as the law's feedback and in (49) (E(k) and the
-        regressors stay measured). ``"trend"``: the same filter whose bank also
+        regressors stay measured; a lost sample's held value is replaced by ỹ(k)
+        there too). ``"trend"``: the same filter whose bank also
         holds drifting-bias (α–β) members, (32) solved against the bias it
         predicts for k + 1.
     residual_filter : float in [0, 1)
@@ -440,6 +441,8 @@ class IDDOTTC(Controller):
         diagnostics = diagnose(
             self, state, k, alpha, g_new, g_check, pv, b, cond, ill, frozen, saturated, y_hat
         )
+        if self.compensation in ("kalman", "trend"):  # a lost sample: the filter's
+            y = jnp.where(obs.valid[:, None], y, y_law)  # ỹ(k), not the held value, next
         new = IDDOTTCState(
             k=k + 1, reference=ref, u_star=state.u_star, y_prev=y, u_prev=u,
             e_prev=y - y_star, e_prev2=state.e_prev, b_prev=b, b_prev2=state.b_prev,
