@@ -154,25 +154,22 @@ def literature(
         t0 = time.perf_counter()
         model_laws = MODEL_LAWS if laws is None else laws
         laws_run = [lb for lb in model_laws if mpc or not lb.startswith("mpc")]
-        if not free:
-            for seed in range(seeds):
-                _model_cells(cells, name, seed, steps, epochs, mod.LAGS, model_laws, laws_run,
-                             plant, ref, log)  # fmt: skip
-            jax.clear_caches()
-            continue
-        # MFAC tuned from the book's algorithm (its reset rule, Φ̂(1), norm) and its first
-        # run's step sizes (trial 0), so tuning can only improve on the listing
-        book0 = next(iter(mod.BOOK_MFAC.values()))
-        tuned = {"mfac": tune("mfac", plant, ref, steps=steps, trials=tune_trials,
-                              base=book0).best,
-                 "pid": tune("pid", plant, ref, steps=steps, trials=tune_trials).best}  # fmt: skip
-        log(f"{name}: tuned mfac {tuned['mfac']}, pid {tuned['pid']} "
-            f"({time.perf_counter() - t0:.0f} s)")  # fmt: skip
-        free_laws = [(f"mfac_book[{run}]", ControllerSpec(kind="mfac",
-                                                          label=_label(f"book_{run}"), **opts),
-                      None) for run, opts in mod.BOOK_MFAC.items()]  # fmt: skip
-        free_laws += [(f"{k}_tuned", ControllerSpec(kind=k, label=f"{k}_tuned"), tuned[k])
-                 for k in ("mfac", "pid")]  # fmt: skip
+        free_laws: list[tuple[str, ControllerSpec, dict[str, Any] | None]] = []
+        if free:
+            # MFAC tuned from the book's algorithm (its reset rule, Φ̂(1), norm) and its
+            # first run's step sizes (trial 0), so tuning can only improve on the listing
+            book0 = next(iter(mod.BOOK_MFAC.values()))
+            tuned = {"mfac": tune("mfac", plant, ref, steps=steps, trials=tune_trials,
+                                  base=book0).best,
+                     "pid": tune("pid", plant, ref, steps=steps,
+                                 trials=tune_trials).best}  # fmt: skip
+            log(f"{name}: tuned mfac {tuned['mfac']}, pid {tuned['pid']} "
+                f"({time.perf_counter() - t0:.0f} s)")  # fmt: skip
+            free_laws = [(f"mfac_book[{run}]",
+                          ControllerSpec(kind="mfac", label=_label(f"book_{run}"), **opts), None)
+                         for run, opts in mod.BOOK_MFAC.items()]  # fmt: skip
+            free_laws += [(f"{k}_tuned", ControllerSpec(kind=k, label=f"{k}_tuned"), tuned[k])
+                          for k in ("mfac", "pid")]  # fmt: skip
         for seed in range(seeds):
             for label, spec, opts in free_laws:
                 cfg = _config(name, seed, steps, epochs, (1, 1), [spec])
@@ -181,10 +178,11 @@ def literature(
                               **out})  # fmt: skip
             _model_cells(cells, name, seed, steps, epochs, mod.LAGS, model_laws, laws_run,
                          plant, ref, log)  # fmt: skip
-            log(f"{name} seed {seed}: " + ", ".join(
-                f"{c['controller']} {c.get('steady_rmse', float('nan')):.3g}"
-                for c in cells if c["plant"] == name and c["seed"] == seed
-                and c["model"] is None))  # fmt: skip
+            if free_laws:
+                log(f"{name} seed {seed}: " + ", ".join(
+                    f"{c['controller']} {c.get('steady_rmse', float('nan')):.3g}"
+                    for c in cells if c["plant"] == name and c["seed"] == seed
+                    and c["model"] is None))  # fmt: skip
         jax.clear_caches()  # a new plant's programs are new; drop the old ones
     return {"cells": cells, "config": {
         "plants": list(plants), "seeds": seeds, "epochs": epochs, "tune_trials": tune_trials,

@@ -247,12 +247,12 @@ def estimator_update(
     # counts by how the members compare on it, not by its size, so that a start-up
     # transient 10⁴ times the steady innovations cannot rank the members through
     # the long average's exponential tail
-    level = jnp.mean(nu * nu, axis=0)
-    scale = jnp.where(valid, rho_prior * est.scale + (1.0 - rho_prior) * level, est.scale)
-    scale_w = jnp.where(valid, rho_prior * est.scale_w + (1.0 - rho_prior), est.scale_w)
-    tiny = jnp.finfo(z.dtype).tiny
-    stat = nu * nu
+    stat, scale, scale_w = nu * nu, est.scale, est.scale_w
     if relative:
+        level = jnp.mean(stat, axis=0)
+        scale = jnp.where(valid, rho_prior * scale + (1.0 - rho_prior) * level, scale)
+        scale_w = jnp.where(valid, rho_prior * scale_w + (1.0 - rho_prior), scale_w)
+        tiny = jnp.finfo(z.dtype).tiny
         stat = stat / jnp.maximum(scale / jnp.maximum(scale_w, tiny), tiny)
     bank_s = jnp.where(valid[None], rho * est.bank_s + (1.0 - rho) * stat, est.bank_s)
     prior_s = jnp.where(valid[None], rho_prior * est.prior_s, est.prior_s)

@@ -26,7 +26,16 @@ from .._solvers import invert_local
 if TYPE_CHECKING:
     from ._state import Box, Topology
 
-__all__ = ["Compensated", "compensate", "compensated_reference_input", "filtered_residual"]
+__all__ = [
+    "BIAS_FILTERS",
+    "Compensated",
+    "compensate",
+    "compensated_reference_input",
+    "filtered_residual",
+]
+
+#: the compensation kinds that run the bias filter (:mod:`iddc.control._estimator`)
+BIAS_FILTERS = ("kalman", "trend")
 
 
 class Compensated(NamedTuple):
@@ -36,6 +45,7 @@ class Compensated(NamedTuple):
     y_law: jax.Array  # what the law reads as y(k): ỹ(k) = f̂(x(k−1)) + d̂(k) ("kalman")
     residual: jax.Array  # r̄(k) (or d̂(k))
     estimator: EstimatorState
+    y_kept: jax.Array  # y(k) for the next step's regressors and E(k): ỹ(k) where lost
 
 
 def compensate(
@@ -57,26 +67,28 @@ def compensate(
     (:mod:`iddc.control._estimator`) on ``z(k) = y(k) − f̂(x(k−1))``; its filtered output
     ``ỹ(k) = f̂(x(k−1)) + d̂(k)`` replaces y(k) as the law's feedback and in (49) (a
     lost sample: the prediction with d̂(k−1)); E(k) and the regressors stay
-    measured, as in the paper. ``"trend"``: the same filter with the bank's
+    measured, as in the paper, except where a sample is lost: there ỹ(k), not the
+    runner's held value (``y_kept``). ``"trend"``: the same filter with the bank's
     local-linear-trend members, and the bias predicted for the next sample,
     ``d̂(k) + b̂(k)``, as the one (32) is solved against. At k = 0 nothing is
     estimated.
     """
-    residual, y_law = residual_prev, y
+    residual, y_law, y_kept = residual_prev, y, y
     if kind == "residual":
         residual = jnp.where(
             k >= 1, filtered_residual(y, f_prev, residual_prev, valid, residual_filter),
             residual_prev,
         )  # fmt: skip
-    elif kind in ("kalman", "trend"):
+    elif kind in BIAS_FILTERS:
         ok = jnp.broadcast_to((valid & (k >= 1))[:, None], y.shape)
         estimator = estimator_update(estimator, y - f_prev, ok, memory=memory)
         # the bias of y(k+1) − f̂(x(k)): d̂(k), with a trend d̂(k) + b̂(k)
         residual = jnp.where(k >= 1, estimator.prediction, residual_prev)
         y_law = jnp.where(k >= 1, f_prev + estimator.d, y)
+        y_kept = jnp.where(valid[:, None], y, y_law)
     if kind is not None:  # the prediction with the estimate of k − 1
         y_hat = jnp.where(k >= 1, f_prev + residual_prev, y)
-    return Compensated(y_hat, y_law, residual, estimator)
+    return Compensated(y_hat, y_law, residual, estimator, y_kept)
 
 
 def filtered_residual(

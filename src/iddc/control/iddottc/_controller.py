@@ -74,7 +74,7 @@ from .._base import Controller, Observation, hyper
 from .._estimator import PRIOR_SAMPLES, estimator_init, prior_variance
 from .._history import bound_map, history_init, history_push
 from .._solvers import chebyshev_nodes
-from ._compensation import compensate, compensated_reference_input
+from ._compensation import BIAS_FILTERS, compensate, compensated_reference_input
 from ._contraction import contraction_target
 from ._diagnostics import IDDOTTCDiagnostics, diagnose
 from ._gain import gain, initial_gain, midpoint, predicted_input
@@ -441,11 +441,9 @@ class IDDOTTC(Controller):
         diagnostics = diagnose(
             self, state, k, alpha, g_new, g_check, pv, b, cond, ill, frozen, saturated, y_hat
         )
-        if self.compensation in ("kalman", "trend"):  # a lost sample: the filter's
-            y = jnp.where(obs.valid[:, None], y, y_law)  # ỹ(k), not the held value, next
         new = IDDOTTCState(
-            k=k + 1, reference=ref, u_star=state.u_star, y_prev=y, u_prev=u,
-            e_prev=y - y_star, e_prev2=state.e_prev, b_prev=b, b_prev2=state.b_prev,
+            k=k + 1, reference=ref, u_star=state.u_star, y_prev=comp.y_kept, u_prev=u,
+            e_prev=comp.y_kept - y_star, e_prev2=state.e_prev, b_prev=b, b_prev2=state.b_prev,
             g_prev=g_prev, g_prev2=g_prev2, g_check=g_check,
             norm_vector=jnp.where(designing, pv, state.norm_vector),
             residual=comp.residual, estimator=comp.estimator, u_star_prev=u_star_k,
@@ -473,7 +471,7 @@ class IDDOTTC(Controller):
             "saturated": diag.saturated,
             "y_hat": diag.y_hat,
         }
-        if self.compensation in ("kalman", "trend"):
+        if self.compensation in BIAS_FILTERS:
             out["kalman_gain"] = state.estimator.gain  # (N, n) K of the bias filter
         if self.record_matrices:
             out.update(gain=state.b_prev, g_check=state.g_check, g_hat_prev=state.g_prev)
