@@ -146,6 +146,7 @@ def test_presets_and_bad_options():
     plus = IDDOTTC.plus(plant)
     assert (plus.feedback, plus.compensation, plus.name) == ("measured", "trend", "plus")
     assert float(plus.memory) == 25.0 and float(plus.beta) == 3.0
+    assert float(plus.noise_weight) == 8.0 and paper.noise_weight is None
     with pytest.raises(ParameterError, match="compensation must be"):
         IDDOTTC(plant, compensation="bias")
     with pytest.raises(ParameterError, match="residual_filter must"):

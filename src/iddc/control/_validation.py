@@ -224,6 +224,7 @@ IDDOTTC: dict[str, Constraint] = {
     "compensation": OneOf((None, "residual", "kalman", "trend")),
     "residual_filter": SHARED["residual_filter"],
     "memory": SHARED["memory"],
+    "noise_weight": Real(0.0, note="None: off"),
     "adaptation": OneOf((None, *ADAPTATIONS)),
     "forgetting": Real(0.5, 1.0, closed="right"),
     "adapt_rate": Real(0.0, 1.0),

@@ -77,7 +77,7 @@ from .._solvers import chebyshev_nodes
 from ._compensation import BIAS_FILTERS, compensate, compensated_reference_input
 from ._contraction import contraction_target
 from ._diagnostics import IDDOTTCDiagnostics, diagnose
-from ._gain import gain, initial_gain, midpoint, predicted_input
+from ._gain import gain, initial_gain, midpoint, predicted_input, weight_by_confidence
 from ._law import control_input, freeze_gain
 from ._mean_value import Regressor, g_hat_tangent, search_alpha
 from ._options import check_dtype, check_options
@@ -147,6 +147,12 @@ class IDDOTTC(Controller):
     memory : float > 1, default 50
         With the bias filter only: the window, in steps, of the noise
         statistics, and the inverse of the least gain.
+    noise_weight : float > 0 or None
+        With the bias filter only, beyond the paper: κ, each error's feedback in
+        B(k) weighted by ``min(1, κ K)``, K the gain the filter chose for that output
+        (:func:`._gain.weight_by_confidence`): where the model error is mostly
+        noise the law leans towards the feed-forward Û*, which takes in no noise.
+        None: off (the gain of (47) as designed).
     adaptation : {None, "rls", "sgd"}
         Beyond the paper: update the model online from closed-loop data
         (:mod:`iddc.control._adaptation`); needs a learned :class:`iddc.model.Model`.
@@ -163,9 +169,8 @@ class IDDOTTC(Controller):
         (``benchmarks/step_latency.py --chunk-size``, this project's 2-core
         machine): with two model passes per step small chunks only add overhead
         (N = 1,000: 34 ms per step with chunks of 64, 27 ms unchunked), while at
-        N = 10,000 chunks of 1,000 beat one batch (287 vs 380 ms). ``model`` keeps a
-        learned model's fast path (``Model.with_fast_path``): its hidden kernels also
-        transposed, for the reverse-mode pass, and its outputs at the origin.
+        N = 10,000 chunks of 1,000 beat one batch (287 vs 380 ms). A learned ``model``
+        keeps its fast path (``Model.with_fast_path``).
     record_matrices : bool
         Record the support blocks of B, Ǧ, Ĝ and the norms ‖Ĝ‖, ‖Ǧ‖, δ_p every step
         (needed by the Theorem 2 monitor); turn off for speed at large N.
@@ -197,6 +202,7 @@ class IDDOTTC(Controller):
     compensation: str | None = eqx.field(static=True)
     residual_filter: jax.Array
     memory: jax.Array
+    noise_weight: jax.Array | None
     _prior_var: jax.Array
     adaptation: str | None = eqx.field(static=True)
     forgetting: jax.Array
@@ -226,6 +232,7 @@ class IDDOTTC(Controller):
         residual_filter: float = 0.0,
         noise_std: Any = None,
         memory: float = 50.0,
+        noise_weight: float | None = None,
         adaptation: str | None = None,
         forgetting: float = 0.99,
         adapt_rate: float = 1e-2,
@@ -238,8 +245,9 @@ class IDDOTTC(Controller):
             model, beta=beta, c=c, eps=eps, feedback=feedback, norm=norm,
             alpha_grid=alpha_grid, alpha_refine=alpha_refine, iterations=iterations,
             rcond=rcond, norm_iterations=norm_iterations, compensation=compensation,
-            residual_filter=residual_filter, memory=memory, adaptation=adaptation,
-            forgetting=forgetting, adapt_rate=adapt_rate, chunk_size=chunk_size,
+            residual_filter=residual_filter, memory=memory, noise_weight=noise_weight,
+            adaptation=adaptation, forgetting=forgetting, adapt_rate=adapt_rate,
+            chunk_size=chunk_size,
         )  # fmt: skip
         dt = check_dtype(dtype or getattr(model, "dtype", None) or jnp.float32)
         # the bias filter's starting noise level: the user's, else the fit's residuals
@@ -259,6 +267,7 @@ class IDDOTTC(Controller):
         self.compensation = compensation
         self.residual_filter = hyper(residual_filter)
         self.memory = hyper(memory)
+        self.noise_weight = None if noise_weight is None else hyper(noise_weight)
         self._prior_var = prior_var
         self.adaptation = adaptation
         self.forgetting = hyper(forgetting)
@@ -281,21 +290,23 @@ class IDDOTTC(Controller):
     def plus(cls, model: AgentMap, **overrides: Any) -> IDDOTTC:
         """The recommended law: the paper's, with measured feedback, the noise-aware,
         offset-free bias filter with drifting-bias members (``compensation="trend"``,
-        memory 25 steps, :mod:`iddc.control._estimator`) and a faster contraction
-        (β = 3, ‖Ǧ‖ ≤ 1/4): the model error's bias and its drift are removed, the
-        sample's noise is kept out of the input as far as the data say it is noise.
+        memory 25 steps, :mod:`iddc.control._estimator`), a faster contraction
+        (β = 3, ‖Ǧ‖ ≤ 1/4) and each error's feedback weighted by the filter's trust
+        in it (``noise_weight=8``): the model error's bias and its drift are
+        removed, and where the data say the one-step error is noise the law leans
+        towards the feed-forward, which takes none of it in.
 
         Chosen by ``benchmarks/choose_plus.py`` over every suite plant × noise 0, 1,
         5 % of the reference's range, and a plant change at 1 %, × 2 seeds, and the
         MFAC book's Examples 4.1 and 4.2 on a first-order and a NARX model × 3 seeds
         (the table is in ``benchmarks/results/choose_plus.md``), as the candidate
-        whose worst ratio to the best candidate of each cell is least: 1.53, against
-        1.66 at β = 0.5, 1.76 and 2.17 at memory 50 with β = 3 and 10, 4.88 for the
-        level-only filter (the earlier preset) and 272 for :meth:`paper`.
+        whose worst ratio to the best candidate of each cell is least: 1.36, against
+        1.44 and 1.80 with κ = 16 and 4, 2.85 unweighted (the previous preset), 9.38
+        for the level-only filter and 522 for :meth:`paper`.
         """
         kwargs: dict[str, Any] = {"feedback": "measured", "norm": "global", "beta": 3.0,
                                   "compensation": "trend", "memory": 25.0,
-                                  "label": "plus"}  # fmt: skip
+                                  "noise_weight": 8.0, "label": "plus"}  # fmt: skip
         kwargs.update(overrides)
         return cls(model, **kwargs)
 
@@ -419,6 +430,8 @@ class IDDOTTC(Controller):
 
         # §4.7 (45)–(47): the gain B(k) from F̌ at ž(k) (§4.6, from pass 2)
         b_new, cond, ill = gain(jac_mid, g_check, rcond=self.rcond)
+        if self.noise_weight is not None:  # beyond the paper: by the filter's trust
+            b_new = weight_by_confidence(b_new, comp.estimator.gain, top, self.noise_weight)
         # §4.8 (III-D): agent i keeps B_i(k−1) while its last measured ‖e_i‖ < ε_i
         e_norm_prev = jnp.linalg.norm(state.e_prev, axis=1)
         b_new, frozen = freeze_gain(b_new, state.b_prev, e_norm_prev, self.eps, k >= 3)

@@ -1,5 +1,5 @@
-"""The initial gain (33), (35), the predicted input and midpoint (43), (44), and the
-feedback gain B(k) (45)–(47)."""
+"""The initial gain (33), (35), the predicted input and midpoint (43), (44), the
+feedback gain B(k) (45)–(47), and (beyond the paper) its noise weighting."""
 
 from __future__ import annotations
 
@@ -20,6 +20,7 @@ __all__ = [
     "jacobi_svd",
     "midpoint",
     "predicted_input",
+    "weight_by_confidence",
 ]
 
 
@@ -162,3 +163,27 @@ def gain(
     cond = jnp.where(s_min > 0, s_top / jnp.where(s_min > 0, s_min, 1.0), jnp.inf)
     ill = s_min <= jnp.sqrt(rcond) * s_top
     return b, cond, ill
+
+
+def weight_by_confidence(
+    b: jax.Array, filter_gain: jax.Array, topology: Topology, kappa: jax.Array
+) -> jax.Array:
+    """Beyond the paper: each error's feedback weighted by the bias filter's trust in it.
+
+    ``B_i`` (N, S, m, n) acts on the errors ``e_j`` of its support ``j ∈ S_i``; the
+    columns acting on output l of agent j are multiplied by
+
+        ω_{j,l}(k) = min(1, κ K_{j,l}(k)),
+
+    ``K`` (N, n) the gain the bias filter chose for that output
+    (:mod:`iddc.control._estimator`): 1 when the one-step model error is signal (no
+    noise, a drifting bias), small when it is mostly white noise. For one agent
+    with one output and open-loop error dynamics ``f`` (``F̌_Y``), the designed
+    ``G = Ǧ`` becomes ``ω Ǧ + (1 − ω) f``: the law moves from the contraction of (42)
+    towards the feed-forward (with the bias removed by Û*), whose error takes in no
+    measurement noise, in proportion to the share of noise the filter measures.
+    Padding slots are left as they are.
+    """
+    w = jnp.minimum(1.0, kappa * filter_gain)  # (N, n)
+    ws = jnp.where(topology.smask[:, :, None], w[topology.support], 1.0)  # (N, S, n)
+    return b * ws[:, :, None, :].astype(b.dtype)

@@ -39,8 +39,8 @@ def check_dtype(dtype: Any) -> Any:
 def check_options(
     model: Any, *, beta: Any, c: Any, eps: Any, feedback: Any, norm: Any, alpha_grid: Any,
     alpha_refine: Any, iterations: Any, rcond: Any, norm_iterations: Any,
-    compensation: Any, residual_filter: Any, memory: Any, adaptation: Any,
-    forgetting: Any, adapt_rate: Any, chunk_size: Any,
+    compensation: Any, residual_filter: Any, memory: Any, noise_weight: Any,
+    adaptation: Any, forgetting: Any, adapt_rate: Any, chunk_size: Any,
 ) -> tuple[float, np.ndarray, np.ndarray]:  # fmt: skip
     """Raise ParameterError for the first bad option; return β, ``c`` as (m,) and
     ``eps`` as (N,) float arrays."""
@@ -70,6 +70,13 @@ def check_options(
         raise ParameterError(
             f"eps must be a scalar or ({n_agents},) array of tolerances > 0; got {eps!r}"
         )
+    if noise_weight is not None:
+        validate("IDDOTTC", {"noise_weight": noise_weight}, PARAMETERS)
+        if compensation not in ("kalman", "trend"):
+            raise ParameterError(
+                f"noise_weight={noise_weight!r} weights the feedback by the bias filter's "
+                f"gain: it needs compensation='kalman' or 'trend' (got {compensation!r})"
+            )
     check_adaptation(adaptation, model, forgetting, adapt_rate)
     return beta_v, c_arr, eps_arr
 
