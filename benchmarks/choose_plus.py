@@ -45,6 +45,10 @@ CANDIDATES: dict[str, dict[str, Any]] = {
     "trend_measured_b2": {"feedback": "measured", "compensation": "trend", "beta": 2.0},
     "trend_measured_m25_b3": {"feedback": "measured", "compensation": "trend", "memory": 25.0,
                               "beta": 3.0},
+    # noise-weighted feedback (IDDOTTC noise_weight = κ), on the preset above
+    **{f"trend_measured_m25_b3_w{k:g}": {"feedback": "measured", "compensation": "trend",
+                                         "memory": 25.0, "beta": 3.0, "noise_weight": k}
+       for k in (4.0, 8.0, 16.0)},
 }
 
 
