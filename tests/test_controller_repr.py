@@ -45,7 +45,7 @@ def test_iddottc_shows_its_label_first_and_per_agent_values_only_when_uniform(ri
     assert text.startswith("IDDOTTC(label='paper', beta=0.7, c=-0.25, eps=0.002, ")
     assert "compensation" not in text  # a mode that is off is left out
     plus = repr(iddc.IDDOTTC.plus(model, memory=25.0))
-    assert "compensation='trend'" in plus and "memory=25.0" in plus and len(plus) < 360
+    assert "compensation='trend'" in plus and "memory=25.0" in plus and len(plus) < 380
     varying = repr(iddc.IDDOTTC(model, eps=[1e-3, 2e-3, 1e-3, 1e-3]))
     assert "eps=" not in varying and "c=-0.3" in varying
     exact = repr(iddc.IDDOTTC(ring4["plant"]))

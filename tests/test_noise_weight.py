@@ -100,7 +100,9 @@ def test_bad_noise_weight_is_refused_naming_the_value():
         ParameterError, match=r"noise_weight=8\.0 .*needs compensation='kalman' or 'trend'"
     ):
         IDDOTTC(plant, noise_weight=8.0)
-    with pytest.raises(ParameterError, match=r"noise_weight must be a real number in \(0, inf\)"):
+    with pytest.raises(
+        ParameterError, match=r"noise_weight must be None or a real number in \(0, inf\); got 0\.0"
+    ):
         IDDOTTC(plant, compensation="trend", noise_weight=0.0)
     with pytest.raises(ParameterError, match=r"noise_weight must be .*got 'high'"):
         IDDOTTC(plant, compensation="kalman", noise_weight="high")

@@ -63,8 +63,9 @@ class Real(Constraint):
     """A real number in an interval; ``closed`` says which ends belong to it.
 
     ``Real(0, 2, closed="right")`` is (0, 2]; ``allow_inf`` lets an open-ended
-    interval take ±inf itself (a threshold that is off); ``note`` is added to the
-    message (``"eq. 42"``).
+    interval take ±inf itself (a threshold that is off); ``allow_none`` lets the
+    option be None (a feature that is off); ``note`` is added to the message
+    (``"eq. 42"``).
     """
 
     low: float = -math.inf
@@ -72,14 +73,20 @@ class Real(Constraint):
     closed: str = "neither"  # "neither", "left", "right", "both"
     allow_inf: bool = False
     note: str = ""
+    allow_none: bool = False
 
-    def describe(self) -> str:
+    def _interval(self) -> str:
         left = "[" if self.closed in ("left", "both") else "("
         right = "]" if self.closed in ("right", "both") else ")"
-        text = f"a real number in {left}{_fmt(self.low)}, {_fmt(self.high)}{right}"
+        text = f"real number in {left}{_fmt(self.low)}, {_fmt(self.high)}{right}"
         return f"{text} ({self.note})" if self.note else text
 
-    def check(self, name: str, value: Any) -> float:
+    def describe(self) -> str:
+        return ("None or a " if self.allow_none else "a ") + self._interval()
+
+    def check(self, name: str, value: Any) -> float | None:
+        if value is None and self.allow_none:
+            return None
         if isinstance(value, bool | str | bytes) or np.ndim(value) != 0:
             raise ParameterTypeError(f"{name} must be {self.describe()}; got {value!r}")
         try:
@@ -87,7 +94,7 @@ class Real(Constraint):
         except (TypeError, ValueError):
             raise ParameterTypeError(f"{name} must be {self.describe()}; got {value!r}") from None
         if math.isnan(v) or (math.isinf(v) and not self.allow_inf):
-            raise ParameterError(f"{name} must be a finite {self.describe()[2:]}; got {v!r}")
+            raise ParameterError(f"{name} must be a finite {self._interval()}; got {v!r}")
         low_ok = v >= self.low if self.closed in ("left", "both") else v > self.low
         high_ok = v <= self.high if self.closed in ("right", "both") else v < self.high
         if not (low_ok and high_ok):
@@ -224,7 +231,7 @@ IDDOTTC: dict[str, Constraint] = {
     "compensation": OneOf((None, "residual", "kalman", "trend")),
     "residual_filter": SHARED["residual_filter"],
     "memory": SHARED["memory"],
-    "noise_weight": Real(0.0, note="None: off"),
+    "noise_weight": Real(0.0, allow_none=True),
     "adaptation": OneOf((None, *ADAPTATIONS)),
     "forgetting": Real(0.5, 1.0, closed="right"),
     "adapt_rate": Real(0.0, 1.0),

@@ -16,6 +16,7 @@ from ..._errors import ParameterError
 from .._adaptation import check_adaptation
 from .._validation import IDDOTTC as PARAMETERS
 from .._validation import validate
+from ._compensation import BIAS_FILTERS
 
 __all__ = ["check_dtype", "check_options"]
 
@@ -56,8 +57,9 @@ def check_options(
         "beta": beta, "feedback": feedback, "norm": norm, "alpha_grid": alpha_grid,
         "alpha_refine": alpha_refine, "iterations": iterations, "rcond": rcond,
         "norm_iterations": norm_iterations, "compensation": compensation,
-        "residual_filter": residual_filter, "memory": memory, "adaptation": adaptation,
-        "forgetting": forgetting, "adapt_rate": adapt_rate, "chunk_size": chunk_size,
+        "residual_filter": residual_filter, "memory": memory, "noise_weight": noise_weight,
+        "adaptation": adaptation, "forgetting": forgetting, "adapt_rate": adapt_rate,
+        "chunk_size": chunk_size,
     }, PARAMETERS)  # fmt: skip
     beta_v = float(checked["beta"])
     c_arr = _real_array(c, (m,))
@@ -70,13 +72,11 @@ def check_options(
         raise ParameterError(
             f"eps must be a scalar or ({n_agents},) array of tolerances > 0; got {eps!r}"
         )
-    if noise_weight is not None:
-        validate("IDDOTTC", {"noise_weight": noise_weight}, PARAMETERS)
-        if compensation not in ("kalman", "trend"):
-            raise ParameterError(
-                f"noise_weight={noise_weight!r} weights the feedback by the bias filter's "
-                f"gain: it needs compensation='kalman' or 'trend' (got {compensation!r})"
-            )
+    if noise_weight is not None and compensation not in BIAS_FILTERS:
+        raise ParameterError(
+            f"noise_weight={noise_weight!r} weights the feedback by the bias filter's "
+            f"gain: it needs compensation='kalman' or 'trend' (got {compensation!r})"
+        )
     check_adaptation(adaptation, model, forgetting, adapt_rate)
     return beta_v, c_arr, eps_arr
 
