@@ -106,3 +106,41 @@ def test_bad_noise_weight_is_refused_naming_the_value():
         IDDOTTC(plant, compensation="trend", noise_weight=0.0)
     with pytest.raises(ParameterError, match=r"noise_weight must be .*got 'high'"):
         IDDOTTC(plant, compensation="kalman", noise_weight="high")
+
+
+def test_each_agent_weights_its_neighbours_from_its_own_data():
+    """The weighting stays decentralised: agent i's step (``iddc deploy``'s, its
+    neighbours' models replaced by the predictions they send) gives row i of the
+    batched input and gain, with the weights below 1 (a noisy loop)."""
+    import equinox as eqx
+
+    from iddc.control._base import Observation
+    from iddc.deploy._step import agent_step, own_prediction
+
+    plant = benchmarks.make("ring4_siso")
+    steps = 40
+    ref = jnp.asarray(benchmarks.default_reference("ring4_siso", steps))
+    ctrl = IDDOTTC.plus(plant, norm="local", dtype="float64")
+    rng = np.random.default_rng(0)
+    y = np.asarray(plant.y0, float)
+    state = ctrl.init(ref, jnp.asarray(y))
+    step = eqx.filter_jit(lambda c, s, o: c.step(s, o))
+    checked = 0
+    for k in range(steps):
+        measured = y + 0.02 * rng.standard_normal(y.shape)
+        obs = Observation(jnp.asarray(k, jnp.int32), jnp.asarray(measured), jnp.ones(4, bool))
+        u, new = step(ctrl, state, obs)
+        if k >= 25 and k % 5 == 0:
+            assert float(jnp.min(8.0 * new.estimator.gain)) < 1.0  # weights below 1
+            heard = own_prediction(ctrl, state, obs.y)  # what each agent sends
+            for i in range(4):
+                own = jnp.asarray(np.eye(4, dtype=bool)[i])
+                ua, sa, _ = agent_step(ctrl, state, obs, own, heard)
+                np.testing.assert_allclose(np.asarray(ua)[i], np.asarray(u)[i], rtol=0, atol=1e-12)
+                np.testing.assert_allclose(
+                    np.asarray(sa.b_prev)[i], np.asarray(new.b_prev)[i], rtol=0, atol=1e-12
+                )
+                checked += 1
+        y = np.asarray(plant.step(jnp.asarray(y), u))
+        state = new
+    assert checked == 12
