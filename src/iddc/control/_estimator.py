@@ -5,9 +5,9 @@ wrong. A fixed low-pass filter of the one-step residual removes it, but is too s
 without noise and feeds each sample's noise into the input with it. This module
 (shared by IDDOTTC's ``compensation="kalman"`` and ``"trend"``, and the MPC's
 disturbance model) separates the two per agent i and output row j, from the data,
-with the
-disturbance model of offset-free MPC (Muske & Badgwell 2002; Pannocchia & Rawlings
-2003): the one-step model error is a slowly varying bias seen through white noise,
+with the disturbance model of offset-free MPC (Muske & Badgwell 2002; Pannocchia &
+Rawlings 2003): the one-step model error is a slowly varying bias seen through white
+noise,
 
     z(k) = y(k) − f̂(x(k−1))                the measured one-step model error
     z(k) = d(k) + v(k),    d(k) = d(k−1) + w(k),

@@ -75,7 +75,8 @@ def check_options(
     if noise_weight is not None and compensation not in BIAS_FILTERS:
         raise ParameterError(
             f"noise_weight={noise_weight!r} weights the feedback by the bias filter's "
-            f"gain: it needs compensation='kalman' or 'trend' (got {compensation!r})"
+            f"gain: it needs compensation={' or '.join(map(repr, BIAS_FILTERS))} "
+            f"(got {compensation!r})"
         )
     check_adaptation(adaptation, model, forgetting, adapt_rate)
     return beta_v, c_arr, eps_arr
