@@ -9,7 +9,6 @@ row (docs/algorithm.md §5). The condition is ``max(δ_c, δ_p) < β / (2(1 + β
 
 from __future__ import annotations
 
-import dataclasses
 from functools import partial
 from typing import Any
 
@@ -21,6 +20,7 @@ from ._black_box import BlackBoxPlant, untraceable
 from ._errors import ParameterError
 from ._lagged import refuse
 from ._local import FIRST_ORDER, gather_neighbours
+from ._monitor_report import Theorem2Report
 from .control._solvers import bounded_root_or_min
 from .control.iddottc._contraction import matrix_norm
 from .control.iddottc._mean_value import Regressor, g_from_jacobians, jacobian_rows_at
@@ -29,46 +29,6 @@ from .plant import Plant
 from .trajectory import Trajectory
 
 __all__ = ["Theorem2Report", "theorem2_monitor", "true_mean_value_alpha"]
-
-
-@dataclasses.dataclass(frozen=True)
-class Theorem2Report:
-    """Per-step monitor series (index k, NaN where undefined) and the summary.
-
-    ``fraction`` is the share of steps k ≥ 2 (with both δ's defined) on which
-    ``max(δ_c, δ_p) < threshold``; ``no_root_fraction`` the share of rows (i, j, k)
-    where the mean-value equation had no root in (0, 1) and the least-squares α was
-    used instead; ``reference_residual`` the largest ‖y*(k+1) − f(x*(k))‖ of the
-    true reference input (large values mean the reference is not reachable in D_u).
-    """
-
-    delta_c: np.ndarray
-    delta_p: np.ndarray
-    g_true_norm: np.ndarray
-    g_hat_norm: np.ndarray
-    g_check_norm: np.ndarray
-    threshold: float
-    fraction: float
-    no_root_fraction: float
-    reference_residual: float
-    norm: str
-
-    def to_dict(self) -> dict[str, Any]:
-        def clean(a: np.ndarray) -> list[float | None]:
-            return [None if not np.isfinite(v) else float(v) for v in a]
-
-        return {
-            "threshold": self.threshold,
-            "fraction": self.fraction,
-            "no_root_fraction": self.no_root_fraction,
-            "reference_residual": self.reference_residual,
-            "norm": self.norm,
-            "delta_c": clean(self.delta_c),
-            "delta_p": clean(self.delta_p),
-            "g_true_norm": clean(self.g_true_norm),
-            "g_hat_norm": clean(self.g_hat_norm),
-            "g_check_norm": clean(self.g_check_norm),
-        }
 
 
 def true_mean_value_alpha(
