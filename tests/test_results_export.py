@@ -18,8 +18,8 @@ import pytest
 import iddc
 from iddc import Status, benchmarks
 from iddc._errors import DataError, ParameterError, ParameterTypeError
+from iddc._figures import draw_figures
 from iddc._io import atomic_write_npz, read_npz
-from iddc._run_parts import draw_figures
 from iddc.plotting import (
     plot_error_norm,
     plot_gains,
@@ -246,8 +246,10 @@ def test_new_figures_are_pyplots_and_saving_can_close_them(traj, tmp_path):
 def test_run_folder_figures_leave_no_pyplot_figure_open(traj, plant, tmp_path):
     plt.close("all")
     trajs = {"oracle": traj, "paper": gains_traj("paper", steps=T)}
-    folder = SimpleNamespace(target=lambda stem: tmp_path / stem)
-    out = draw_figures(folder, plant, trajs, {}, SimpleNamespace(figures=["png"]))
+    for name, t in trajs.items():  # the files a figure job reads
+        t.save(tmp_path / "trajectories" / f"{name}.npz")
+    folder = SimpleNamespace(target=lambda rel: tmp_path / rel, source=lambda rel: tmp_path / rel)
+    out = draw_figures(folder, plant, trajs, {}, ["png"])
     assert sorted(p.name for p in (tmp_path / "figures").iterdir()) == [
         "error_norm.png",
         "gains_paper.png",

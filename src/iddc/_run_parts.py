@@ -1,7 +1,6 @@
 """The parts of :func:`iddc.runs.run_pipeline` around its stages: the guard of a run
 folder (its manifest ``iddc-run.json``, its lock, the stored copy of a user plant
-file), the background compilation of every closed loop while the model trains, and
-the drawing of the run's figures.
+file), and the background compilation of every closed loop while the model trains.
 """
 
 from __future__ import annotations
@@ -21,7 +20,7 @@ from ._errors import ConfigError, IDDCError
 from ._io import atomic_write_text, json_text
 from .config import RunConfig, load_plant
 
-__all__ = ["MANIFEST", "check_target", "draw_figures", "figure_captions", "finished",
+__all__ = ["MANIFEST", "check_target", "finished",
            "folder_lock", "manifest_text", "open_run", "precompile", "read_manifest",
            "run_identity", "stored_plant_file", "write_manifest"]  # fmt: skip
 
@@ -356,63 +355,3 @@ def precompile(config: RunConfig, plant: Any, ref: np.ndarray) -> list[threading
     for thread in threads:
         thread.start()
     return threads
-
-
-def figure_captions(trajs: dict[str, Any], monitors: dict[str, Any]) -> list[tuple[str, str]]:
-    """(caption, path) of every figure a run draws for these loops and monitors."""
-    caps = [
-        ("Outputs and references", "figures/outputs.png"),
-        ("Tracking-error norm ‖E(k)‖", "figures/error_norm.png"),
-        ("Inputs (saturation marked)", "figures/inputs.png"),
-        ("Communication graph", "figures/graph.png"),
-    ]
-    for name, traj in trajs.items():
-        if "gain_norm" in traj.diagnostics:
-            caps.append((f"Gain norms: {name}", f"figures/gains_{name}.png"))
-    for name in monitors:
-        caps.append((f"Theorem 2 monitor: {name}", f"figures/monitor_{name}.png"))
-    return caps
-
-
-def draw_figures(
-    folder: Any,
-    plant: Any,
-    trajs: dict[str, Any],
-    monitors: dict[str, Any],
-    config: RunConfig,
-) -> dict[str, Path]:
-    """Draw every figure of the run into ``folder``'s ``figures/``; caption → path."""
-    from . import plotting
-    from .monitor import Theorem2Report
-
-    figs: dict[str, Any] = {
-        "figures/outputs": plotting.plot_outputs(trajs),
-        "figures/error_norm": plotting.plot_error_norm(trajs),
-        "figures/inputs": plotting.plot_inputs(trajs, u_bounds=(plant.u_lower, plant.u_upper)),
-        "figures/graph": plotting.plot_graph(plant.graph),
-    }
-    for name, traj in trajs.items():
-        if "gain_norm" in traj.diagnostics:
-            figs[f"figures/gains_{name}"] = plotting.plot_gains(traj)
-    for name, mon in monitors.items():
-        rep = Theorem2Report(
-            **{
-                k: (
-                    np.array([np.nan if v is None else v for v in mon[k]], float)
-                    if isinstance(mon[k], list)
-                    else mon[k]
-                )
-                for k in mon
-            }
-        )
-        figs[f"figures/monitor_{name}"] = plotting.plot_monitor(rep)
-    out: dict[str, Path] = {}
-    caps = dict((rel[:-4], cap) for cap, rel in figure_captions(trajs, monitors))
-    for stem, fig in figs.items():
-        if fig is None:
-            continue
-        paths = plotting.save_figure(fig, folder.target(stem), formats=tuple(config.figures),
-                                     close=True)  # fmt: skip
-        png = [p for p in paths if p.suffix == ".png"]
-        out[caps.get(stem, stem)] = png[0] if png else paths[0]
-    return out

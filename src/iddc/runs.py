@@ -47,9 +47,10 @@ from typing import Any
 
 import numpy as np
 
+from ._figures import FigureHelper, draw_figures, figure_captions
 from ._io import digest, json_text, jsonable, write_json
 from ._run_folder import RunFolder
-from ._run_parts import MANIFEST, draw_figures, figure_captions, manifest_text, open_run, precompile
+from ._run_parts import MANIFEST, manifest_text, open_run, precompile
 from .config import RunConfig
 
 __all__ = ["RunFolder", "RunResult", "new_run_dir", "run_pipeline"]
@@ -109,9 +110,10 @@ def run_pipeline(
     """
     t_start = time.perf_counter()
     path = Path(out)
-    with open_run(config, base, path, force=force, plant_from_run=plant_from_run) as opened:
+    with (open_run(config, base, path, force=force, plant_from_run=plant_from_run) as opened,
+          FigureHelper() as helper):  # fmt: skip
         result = _run_stages(config, path, opened, on_stage=on_stage, quiet=quiet,
-                             redraw=redraw)  # fmt: skip
+                             redraw=redraw, helper=helper)  # fmt: skip
     result.seconds = time.perf_counter() - t_start
     return result
 
@@ -124,6 +126,7 @@ def _run_stages(
     on_stage: Callable[[str, str], None] | None,
     quiet: bool,
     redraw: bool = False,
+    helper: FigureHelper | None = None,
 ) -> RunResult:
     from . import pipeline as cell
     from .control._registry import CONTROLLERS
@@ -217,6 +220,8 @@ def _run_stages(
         rel = f"trajectories/{spec.name}.npz"
 
         def do_control(spec: Any = spec, options: dict = options, rel: str = rel) -> None:
+            if helper is not None and config.figures:  # its imports overlap the loops
+                helper.start()
             ctrl = cell.build_controller(config, spec, model=model, plant=plant, options=options)
             cell.close_loop(config, plant, ctrl, ref).save(folder.target(rel))
 
@@ -247,7 +252,8 @@ def _run_stages(
         for old in _figure_paths(folder.root):  # an earlier attempt's, or (written in
             old.unlink()  # place) an unfinished run's: not this run's
         if config.figures:  # ``figures: []`` asks for none
-            figures.update(draw_figures(folder, plant, trajs, monitors, config))
+            figures.update(draw_figures(folder, plant, trajs, monitors, config.figures,
+                                        helper=helper))  # fmt: skip
 
     def figure_files() -> list[str]:
         return [str(p.relative_to(folder.root)) for p in _figure_paths(folder.root)]
