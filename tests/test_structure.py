@@ -22,10 +22,11 @@ LAYERS: list[tuple[str, ...]] = [
     ("plant", "_plant_forms", "_lagged", "_black_box", "interop", "benchmarks", "data", "model"),
     ("control",),
     ("simulation", "_rollout", "trajectory", "loop"),
-    ("monitor", "tuning"),
+    ("monitor", "_monitor_report", "tuning"),
     ("plotting", "report"),
     ("config", "_config_errors", "_plant_file", "pipeline"),
-    ("runs", "_run_folder", "_run_parts", "sweep", "_sweep_report", "bench", "deploy", "testing"),
+    ("runs", "_run_folder", "_run_parts", "_figures", "sweep", "_sweep_report", "bench", "deploy",
+     "testing"),
     ("cli", "_cli_common", "_cli_display", "_cli_scale", "__main__"),
 ]
 LEVEL = {name: i for i, names in enumerate(LAYERS) for name in names}
