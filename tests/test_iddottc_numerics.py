@@ -106,26 +106,28 @@ def test_interpolated_root_or_min_converges_with_nodes():
     assert errors[0] < 1e-2 and errors[1] < 1e-5 and errors[2] < 1e-8, errors
 
 
-def test_lanczos_spectral_norm_matches_dense_svd():
+@pytest.mark.parametrize("n_agents", [40, 300])
+def test_lanczos_spectral_norm_matches_dense_svd(n_agents):
     """Above DENSE_NORM_LIMIT rows the norm of (42) is iterative: 20 Lanczos steps
     give the dense SVD's value cold (to 1e-5), warm-started after a perturbation (to
-    1e-10), never above it, and 0 for the zero matrix."""
+    1e-10), never above it, and 0 for the zero matrix; just above the switch (80 rows)
+    as well as far above it."""
     from iddc._local import DENSE_NORM_LIMIT, spectral_norm
 
-    g = Graph.circulant(300, [1, 2, 5])
+    g = Graph.circulant(n_agents, [1, 2, 5])
     sup, sm = jnp.asarray(g.support_index), jnp.asarray(g.support_mask)
     rng = np.random.default_rng(0)
-    blocks = jnp.asarray(rng.normal(size=(300, sup.shape[1], 2, 2)))
-    assert 300 * 2 > DENSE_NORM_LIMIT
+    blocks = jnp.asarray(rng.normal(size=(n_agents, sup.shape[1], 2, 2)))
+    assert n_agents * 2 > DENSE_NORM_LIMIT
     norm = jax.jit(lambda b, v: spectral_norm(b, sup, sm, iterations=20, v0=v))
     exact = np.linalg.norm(np.asarray(block_to_dense(blocks, sup, sm)), 2)
-    est, v = norm(blocks, jnp.ones((300, 2)))
+    est, v = norm(blocks, jnp.ones((n_agents, 2)))
     assert exact * (1 - 1e-5) <= float(est) <= exact * (1 + 1e-12)
     moved = blocks + 0.01 * jnp.asarray(rng.normal(size=blocks.shape))
     exact2 = np.linalg.norm(np.asarray(block_to_dense(moved, sup, sm)), 2)
     est2, _ = norm(moved, v)
     np.testing.assert_allclose(float(est2), exact2, rtol=1e-10)
-    zero, _ = norm(jnp.zeros_like(blocks), jnp.ones((300, 2)))
+    zero, _ = norm(jnp.zeros_like(blocks), jnp.ones((n_agents, 2)))
     assert float(zero) == 0.0
 
 

@@ -23,8 +23,10 @@ import numpy as np
 
 LocalFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
 
-# Above this many rows (N * n) spectral norms use Lanczos instead of a dense SVD.
-DENSE_NORM_LIMIT = 512
+# Above this many rows (N * n) spectral norms use Lanczos instead of a dense SVD: the
+# measured crossover (float32, 2-core CPU: at 64 rows the SVD takes 0.34 ms and 20
+# Lanczos steps 0.26 ms; at 512 rows 26 ms against 0.78 ms, both to about 1e-7).
+DENSE_NORM_LIMIT = 64
 
 
 class JacobianBlocks(NamedTuple):

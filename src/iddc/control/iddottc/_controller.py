@@ -122,7 +122,7 @@ class IDDOTTC(Controller):
     rcond : float
         Relative Tikhonov level of the gain solve (47).
     norm_iterations : int, default 20
-        Lanczos (Golub–Kahan) steps for the spectral norm of (42) when N·n > 512
+        Lanczos (Golub–Kahan) steps for the spectral norm of (42) when N·n > 64
         (dense SVD below), warm-started from the previous step's Ritz vector; 20
         steps are accurate to ~1e-6 from a cold start on random block-sparse
         matrices (60 power-iteration steps, the earlier method: ~3e-4).
