@@ -103,6 +103,32 @@ def test_any_matrix_gives_a_valid_graph_or_a_graph_error(a: np.ndarray) -> None:
     assert nx.is_strongly_connected(g.to_networkx())
 
 
+@given(st.integers(1, 12).flatmap(
+    lambda n: st.lists(st.tuples(st.integers(0, n - 1), st.integers(0, n - 1)), max_size=40)
+    .map(lambda edges: (n, edges))))  # fmt: skip
+def test_reachability_from_agent_0_in_python_equals_scipy_and_networkx(case: Any) -> None:
+    """The strong-connectivity check's search (Python below ``_PY_BFS_EDGES`` edges,
+    scipy above): the same agents as networkx's descendants of agent 0."""
+    from iddc import graph as graph_module
+
+    n, edges = case
+    src = np.array([e[0] for e in edges], np.int64)
+    dst = np.array([e[1] for e in edges], np.int64)
+    here = graph_module._reached_from_0(src, dst, n)
+    limit = graph_module._PY_BFS_EDGES
+    try:
+        graph_module._PY_BFS_EDGES = -1  # every search by scipy
+        by_scipy = graph_module._reached_from_0(src, dst, n)
+    finally:
+        graph_module._PY_BFS_EDGES = limit
+    g = nx.DiGraph()
+    g.add_nodes_from(range(n))
+    g.add_edges_from(edges)
+    expected = np.zeros(n, bool)
+    expected[[0, *nx.descendants(g, 0)]] = True
+    assert here.tolist() == by_scipy.tolist() == expected.tolist()
+
+
 @given(strongly_connected(min_agents=3), st.data())
 def test_removing_every_in_edge_of_an_agent_is_named(a: np.ndarray, data: Any) -> None:
     i = data.draw(st.integers(0, a.shape[0] - 1))

@@ -381,27 +381,50 @@ def _check_count(n: Any, low: int) -> None:
         raise GraphError(f"n_agents must be an integer >= {low}; got {n!r}")
 
 
+#: Up to this many edges reachability is searched in Python (no scipy import).
+_PY_BFS_EDGES = 50_000
+
+
+def _reached_from_0(src: np.ndarray, dst: np.ndarray, n_agents: int) -> np.ndarray:
+    """(n_agents,) bool: the agents a path of edges ``src[e] -> dst[e]`` leads to from
+    agent 0 (agent 0 included)."""
+    if src.size > _PY_BFS_EDGES:
+        from scipy.sparse import csr_matrix
+        from scipy.sparse.csgraph import breadth_first_order
+
+        adj = csr_matrix((np.ones(src.size, np.int8), (src, dst)), shape=(n_agents, n_agents))
+        seen = np.zeros(n_agents, bool)
+        seen[breadth_first_order(adj, 0, directed=True, return_predecessors=False)] = True
+        return seen
+    order = np.argsort(src, kind="stable")
+    starts = np.searchsorted(src[order], np.arange(n_agents + 1)).tolist()
+    targets = dst[order].tolist()
+    seen_list = [False] * n_agents
+    seen_list[0] = True
+    stack = [0]
+    while stack:
+        a = stack.pop()
+        for b in targets[starts[a] : starts[a + 1]]:
+            if not seen_list[b]:
+                seen_list[b] = True
+                stack.append(b)
+    return np.asarray(seen_list, bool)
+
+
 def _check_strongly_connected(rows: np.ndarray, cols: np.ndarray, n_agents: int) -> None:
     """Assumption A3: every agent's output reaches every other agent.
 
-    Information flows j -> i when ``A[i, j] = 1``; the check uses scipy's strongly
-    connected components on the sparse edge list (O(edges)). The error names the
-    agents that never receive agent 0's output and those whose output never
-    reaches agent 0.
+    Information flows j -> i when ``A[i, j] = 1``; the graph is strongly connected
+    exactly when agent 0's output reaches every agent and every agent's reaches agent
+    0: two breadth-first searches, O(edges) each (in Python up to
+    ``_PY_BFS_EDGES`` edges, by scipy's sparse graph routines above, whose import
+    alone costs about 0.25 s of every process's start). The error names the agents
+    that never receive agent 0's output and those whose output never reaches agent 0.
     """
-    from scipy.sparse import csr_matrix
-    from scipy.sparse.csgraph import breadth_first_order, connected_components
-
-    flow = csr_matrix((np.ones(rows.size, np.int8), (cols, rows)), shape=(n_agents, n_agents))
-    n_comp, _ = connected_components(flow, directed=True, connection="strong")
-    if n_comp == 1:
+    hears_0 = _reached_from_0(cols, rows, n_agents)  # along the flow j -> i
+    heard_by_0 = _reached_from_0(rows, cols, n_agents)  # against it
+    if hears_0.all() and heard_by_0.all():
         return
-    hears_0 = np.zeros(n_agents, bool)
-    hears_0[breadth_first_order(flow, 0, directed=True, return_predecessors=False)] = True
-    heard_by_0 = np.zeros(n_agents, bool)
-    heard_by_0[breadth_first_order(flow.T.tocsr(), 0, directed=True, return_predecessors=False)] = (
-        True
-    )
     parts = []
     if not hears_0.all():
         parts.append(
