@@ -416,8 +416,8 @@ def _check_strongly_connected(rows: np.ndarray, cols: np.ndarray, n_agents: int)
 
     Information flows j -> i when ``A[i, j] = 1``; the graph is strongly connected
     exactly when agent 0's output reaches every agent and every agent's reaches agent
-    0: two breadth-first searches, O(edges) each (in Python up to
-    ``_PY_BFS_EDGES`` edges, by scipy's sparse graph routines above, whose import
+    0: two reachability searches, O(edges) each (a depth-first one in Python up to
+    ``_PY_BFS_EDGES`` edges, scipy's breadth-first order above, whose import
     alone costs about 0.25 s of every process's start). The error names the agents
     that never receive agent 0's output and those whose output never reaches agent 0.
     """
