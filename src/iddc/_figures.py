@@ -225,7 +225,8 @@ class FigureHelper:
 
     def draw(self, jobs: Sequence[Mapping[str, Any]], loaded: Mapping[str, Any]) -> list[str]:
         """Draw ``jobs``, about half here and half in the helper; the paths written."""
-        self.start()
+        if len(jobs) >= _MIN_JOBS:  # fewer: no process is started for them
+            self.start()
         proc, mine, theirs = self._proc, list(jobs), []
         if proc is not None and len(jobs) >= _MIN_JOBS:
             mine, theirs = _share(jobs, helper_ready=self._ready.is_set())

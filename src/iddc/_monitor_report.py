@@ -45,11 +45,7 @@ class Theorem2Report:
             "no_root_fraction": self.no_root_fraction,
             "reference_residual": self.reference_residual,
             "norm": self.norm,
-            "delta_c": clean(self.delta_c),
-            "delta_p": clean(self.delta_p),
-            "g_true_norm": clean(self.g_true_norm),
-            "g_hat_norm": clean(self.g_hat_norm),
-            "g_check_norm": clean(self.g_check_norm),
+            **{k: clean(getattr(self, k)) for k in _SERIES},
         }
 
     @classmethod
