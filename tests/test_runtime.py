@@ -64,3 +64,24 @@ def test_a_users_own_setting_wins(
         monkeypatch.setenv(key, value)
     assert iddc.prefer_fast_compilation() is expected
     assert os.environ.get("XLA_FLAGS") == env.get("XLA_FLAGS")
+
+
+def test_a_program_that_compiles_in_milliseconds_is_kept_and_loaded_by_the_next_process(
+    tmp_path,
+) -> None:
+    """Small programs are cached too: a second process loads the program from the
+    folder (JAX's cache-hit event) instead of compiling it again."""
+    code = (
+        "import jax, jax.numpy as jnp, iddc\n"
+        f"assert iddc.use_compilation_cache({str(tmp_path / 'cache')!r}) is not None\n"
+        "hits = []\n"
+        "jax.monitoring.register_event_listener(lambda name, **kw: hits.append(name))\n"
+        "print(float(jax.jit(lambda x: jnp.sin(x) * 3.25 + 1.5)(jnp.float32(0.5))))\n"
+        "print(sum(h == '/jax/compilation_cache/cache_hits' for h in hits))\n"
+    )
+    first, second = _python(code), _python(code)
+    assert first[0] == second[0]
+    # every program the first process compiled (each in milliseconds) is in the folder,
+    # and the second process loaded every one of them
+    kept = len(list((tmp_path / "cache").glob("*-cache")))
+    assert first[1] == "0" and int(second[1]) == kept >= 1, (first, second, kept)

@@ -30,8 +30,13 @@ def use_compilation_cache(path: str | os.PathLike[str] | None = None) -> Path | 
     ----------
     path : path-like, optional
         The cache folder; default ``$IDDC_JAX_CACHE``, else ``~/.cache/iddc/jax``.
-        Programs that took at least 0.2 s to compile are kept. ``IDDC_JAX_CACHE=off``
-        (with no ``path``) keeps none: then nothing is written outside a run folder.
+        Every program is kept, however quickly it compiled: a closed loop also
+        compiles dozens of small programs (its reference inputs, initial state, random
+        keys), and with only those over 0.2 s kept, each new process compiled them
+        again. Measured on this project's 2-core machine: a second process's ``plus``
+        closed loop on ``ring4_siso`` took 1.46–1.55 s against 1.77–1.79 s, and the
+        test suite 612 s against 696–740 s. ``IDDC_JAX_CACHE=off`` (with no ``path``)
+        keeps none: then nothing is written outside a run folder.
 
     Returns
     -------
@@ -54,7 +59,7 @@ def use_compilation_cache(path: str | os.PathLike[str] | None = None) -> Path | 
     try:
         folder.mkdir(parents=True, exist_ok=True)
         jax.config.update("jax_compilation_cache_dir", str(folder))
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     except (OSError, AttributeError):  # pragma: no cover - a read-only home
         return None
