@@ -59,6 +59,25 @@ def test_a_new_fit_plant_instance_or_hyper_parameter_value_compiles_nothing(ring
     assert not np.array_equal(a.U, b.U)  # the values did change the runs
 
 
+def test_a_loop_that_compiles_nothing_traces_nothing_either(ring4) -> None:
+    """The loop carry's dtypes come from a trace of the controller's step
+    (``_rollout.widened``), kept per structure: a second loop of the same structures
+    traces nothing, and a state that widens (a float32 controller on a float64 model)
+    is widened from the kept dtypes to the same trajectory, bitwise."""
+    plant, (m0, m1), ref = ring4["plant"], ring4["models"], ring4["ref"]
+    mixed, model64 = ring3(), _float64_model()
+    iddc.simulate(plant, iddc.IDDOTTC.plus(m0), ref, 40)
+    first = iddc.simulate(mixed, iddc.IDDOTTC.plus(model64, dtype=jnp.float32), reference(), 30)
+    with new_programs() as count:
+        a = iddc.simulate(plant, iddc.IDDOTTC.plus(m1, beta=2.0), ref, 40)
+        again = iddc.simulate(
+            mixed, iddc.IDDOTTC.plus(model64, dtype=jnp.float32), reference(), 30
+        )
+    assert count == {"n": 0, "traces": 0}, count
+    assert a.ok and again.ok
+    assert again.U.tobytes() == first.U.tobytes() and again.Y.tobytes() == first.Y.tobytes()
+
+
 def test_plants_of_one_family_share_code_across_parameter_draws_and_noise() -> None:
     ref = benchmarks.default_reference("scalable_ring", 20, n_agents=6)
     p0 = benchmarks.make("scalable_ring", n_agents=6, seed=0, noise_std=0.01)
