@@ -59,23 +59,45 @@ def test_a_new_fit_plant_instance_or_hyper_parameter_value_compiles_nothing(ring
     assert not np.array_equal(a.U, b.U)  # the values did change the runs
 
 
+class _Widening(Probe):
+    """A Probe whose state's ``y`` comes back float64 from a float32 one (a numpy
+    float64 factor, in 64-bit mode): the loop carry must widen to the step's dtypes."""
+
+    def step(self, state: Any, obs: Any) -> Any:
+        u, new = super().step(state, obs)
+        return u, new._replace(y=new.y * np.float64(1.0))
+
+
 def test_a_loop_that_compiles_nothing_traces_nothing_either(ring4) -> None:
     """The loop carry's dtypes come from a trace of the controller's step
     (``_rollout.widened``), kept per structure: a second loop of the same structures
-    traces nothing, and a state that widens (a float32 controller on a float64 model)
-    is widened from the kept dtypes to the same trajectory, bitwise."""
+    traces nothing, and a state that widens is widened from the kept dtypes as from a
+    fresh trace (the bitwise case "a state that widens" below checks both loops)."""
+    from iddc import _rollout
+    from iddc.control import Observation
+
     plant, (m0, m1), ref = ring4["plant"], ring4["models"], ring4["ref"]
-    mixed, model64 = ring3(), _float64_model()
-    iddc.simulate(plant, iddc.IDDOTTC.plus(m0), ref, 40)
-    first = iddc.simulate(mixed, iddc.IDDOTTC.plus(model64, dtype=jnp.float32), reference(), 30)
-    with new_programs() as count:
-        a = iddc.simulate(plant, iddc.IDDOTTC.plus(m1, beta=2.0), ref, 40)
-        again = iddc.simulate(
-            mixed, iddc.IDDOTTC.plus(model64, dtype=jnp.float32), reference(), 30
-        )
-    assert count == {"n": 0, "traces": 0}, count
-    assert a.ok and again.ok
-    assert again.U.tobytes() == first.U.tobytes() and again.Y.tobytes() == first.Y.tobytes()
+    iddc.simulate(plant, iddc.IDDOTTC(m0, beta=0.5, c=-0.3), ref, 40)
+    with jax.enable_x64(True):
+        probe = _Widening(u_value=0.1)
+        first = iddc.simulate(ring3(), probe, reference(), 30)
+        with new_programs() as count:
+            again = iddc.simulate(ring3(), _Widening(u_value=0.2), reference(), 30)
+        y0 = jnp.zeros((3, 1), jnp.float32)
+        state = probe.init(jnp.asarray(reference(), jnp.float32), y0)
+        obs = Observation(np.int32(0), y0, jnp.ones(3, bool))
+        kept = _rollout.widened(probe, state, obs)
+        fresh = _rollout._cast(state, _rollout._widened_dtypes(probe, state, obs))
+    with new_programs() as count32:
+        a = iddc.simulate(plant, iddc.IDDOTTC(m1, beta=0.9, c=-0.2), ref, 40)
+    assert count == count32 == {"n": 0, "traces": 0}, (count, count32)
+    assert a.ok and first.ok and again.ok
+    assert np.all(first.U == np.float32(0.1)) and np.all(again.U == np.float32(0.2))
+    # the kept dtypes are a fresh trace's: the float32 y widened to float64
+    assert [x.dtype for x in jax.tree_util.tree_leaves(kept)] == [
+        x.dtype for x in jax.tree_util.tree_leaves(fresh)
+    ]
+    assert kept.y.dtype == jnp.float64 and state.y.dtype == jnp.float32
 
 
 def test_plants_of_one_family_share_code_across_parameter_draws_and_noise() -> None:
@@ -146,6 +168,7 @@ _CASES: dict[str, Callable[[], tuple[Any, Any, Any, int, dict[str, Any]]]] = {
     ),
     "non-finite input": lambda: (ring3(), Probe(u_value=0.1, nan_at=3), reference(), 30, {}),
     "saturating pid": lambda: (ring3(), iddc.PID(ring3()), 5.0 * reference(), 30, {}),
+    "a state that widens": lambda: (ring3(), _Widening(u_value=0.1), reference(), 30, {}),
     "float32 controller, float64 model": lambda: (
         ring3(), iddc.IDDOTTC.plus(_float64_model(), dtype=jnp.float32), reference(), 30, {}
     ),
@@ -154,7 +177,8 @@ _CASES: dict[str, Callable[[], tuple[Any, Any, Any, int, dict[str, Any]]]] = {
 
 def _float64_model() -> Any:
     """A model whose map returns float64 from float32 inputs (a numpy float64
-    constant): the controller's float32 state widens after its first step."""
+    constant); the controller keeps its state in float32 (:class:`_Widening` is a
+    state that widens)."""
 
     def local(y: Any, phi: Any, u: Any) -> Any:
         return np.float64(0.5) * jnp.tanh(y) + 0.2 * phi.sum(1) + np.float64(0.9) * u
