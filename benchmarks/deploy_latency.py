@@ -10,6 +10,8 @@ the communication and the per-step work, not the fit), or the deployment of
 ``--timeout``, its ``steps`` from ``--steps`` when given), at ``--rate`` Hz on
 127.0.0.1, and prints the median and 99th percentile over every agent and step of:
 
+- loop latency: from the plant's publishing y(k) to its receiving agent i's u_i(k)
+  (what a real plant waits for its inputs);
 - message latency: one-way, from a neighbour's send to this agent's receive;
 - neighbour wait: from this agent's own publish until every neighbour's step-k
   message is in (what lockstep costs);
@@ -81,7 +83,8 @@ def main(argv: list[str] | None = None) -> int:
     s = res.summary
     agents = s["agents"]
     t = s["timing"]
-    rows = [("message latency (one-way)", t["message_latency"]),
+    rows = [("loop (y published -> u in)", t["loop_latency"]),
+            ("message latency (one-way)", t["message_latency"]),
             ("neighbour wait per step", t["neighbour_wait"]),
             ("compute per step", t["compute"]), ("step (measure..apply)", t["step"]),
             ("period between steps", t["period"])]  # fmt: skip

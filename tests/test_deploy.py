@@ -45,6 +45,67 @@ deploy: {{timeout: {timeout}, start_timeout: 240}}
 """
 
 
+# --------------------------------------------------------------- checkpoints
+def test_a_checkpoint_restores_state_carry_and_record_exactly(tmp_path):
+    """Written packed (one array per dtype and an index), read back by name: every
+    state leaf, carried array and record row as it was, dtypes included; a damaged
+    index is a DataError naming the file, and restore then starts afresh (None)."""
+    from typing import NamedTuple
+
+    from iddc import DataError
+    from iddc.deploy._agent_state import (
+        AgentRecord,
+        Carry,
+        read_checkpoint,
+        restore,
+        write_checkpoint,
+    )
+
+    class State(NamedTuple):
+        k: jax.Array
+        gain: jax.Array
+        frozen: jax.Array
+
+    state = State(jnp.asarray(7, jnp.int32), jnp.arange(12.0).reshape(3, 2, 2),
+                  jnp.asarray([True, False, True]))  # fmt: skip
+    rec = AgentRecord(6, 3, 1, 1)
+    rec.measured(2, np.array([0.25]), np.array([0.5]), False, True, False, 0.0)
+    rec.controlled(2, np.array([-0.75]), np.array([0, 1, 3], np.int8), 1e-3, 2e-3, 4e-3)
+    rec.diagnostics(2, {"gain_norm": np.array([1.5, 2.5, 3.5]), "total": 9.0}, 1)
+    carry = Carry(np.array([[0.1], [0.2], [0.3]]), 1, 1)
+    carry.pred_next, carry.subst = np.array([0.4]), np.array([0, 2, 0], np.int8)
+    path = tmp_path / "agent-1.ckpt.npz"
+    write_checkpoint(path, state, carry, 2, 3, rec)
+
+    arrays, meta = read_checkpoint(path)
+    assert meta["k_last"] == 2 and meta["incarnation"] == 3
+    assert arrays["u"].dtype == np.float64 and arrays["subst"].dtype == np.int8
+    back = AgentRecord(6, 3, 1, 1)
+    got, c, k_last, incarnation = restore(path, state, back)
+    assert (k_last, incarnation) == (2, 3)
+    for a, b in zip(got, state, strict=True):
+        assert a.dtype == b.dtype and np.array_equal(a, b)
+    for key, value in rec.arr.items():
+        np.testing.assert_array_equal(back.arr[key], value, err_msg=key)
+        assert back.arr[key].dtype == value.dtype, key
+    np.testing.assert_array_equal(back.diag["gain_norm"], rec.diag["gain_norm"])
+    assert back.diag["gain_norm"][2] == 2.5
+    np.testing.assert_array_equal(c.view_y, carry.view_y)
+    np.testing.assert_array_equal(c.pred_next, [0.4])
+    assert c.prev_view is None and c.substituted
+
+    # the index no longer matches its packs: refused by name, and restore starts afresh
+    from iddc._io import atomic_write_npz, read_npz
+
+    packed, meta = read_npz(path)
+    index = json.loads(meta["packed"])
+    index["arrays"][0][3] = 10**6  # an offset past the end of its pack
+    atomic_write_npz(path, packed, {**meta, "packed": json.dumps(index)})
+    with pytest.raises(DataError, match=r"agent-1\.ckpt\.npz: corrupt checkpoint index"):
+        read_checkpoint(path)
+    assert restore(path, state, AgentRecord(6, 3, 1, 1)) is None
+
+
 # ------------------------------------------------------------------ messages
 def test_messages_round_trip_and_reject_garbage():
     data = msg.encode(msg.STEP, 3, 17, [0.5, -1.0], [0.25, 0.0], flags=msg.HELD, sent=123.5)

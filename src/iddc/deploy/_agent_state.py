@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .._io import atomic_write_npz
+from .._errors import DataError
+from .._io import atomic_write_npz, read_npz
 
-__all__ = ["AgentRecord", "Carry", "restore", "write_checkpoint"]
+__all__ = ["AgentRecord", "Carry", "read_checkpoint", "restore", "write_checkpoint"]
 
 _CARRY = ("view_y", "heard", "u_view", "u_known", "prev_view", "pred_next", "last_valid",
           "subst")  # fmt: skip
@@ -90,7 +92,13 @@ class AgentRecord:
 
 def write_checkpoint(path: Path, state: Any, carry: Carry, k: int, incarnation: int,
                      rec: AgentRecord) -> None:  # fmt: skip
-    """The state after step k, the carry and the record, atomically (temp + rename)."""
+    """The state after step k, the carry and the record, atomically (temp + rename).
+
+    The arrays (about 60: the record's, the diagnostics', the state's leaves) are
+    written as one flat array per dtype with an index in the metadata: an npz member
+    costs about 70 µs to write, so 60 members took 3.5–4 ms, several times the
+    controller's step, and at one checkpoint a step that alone kept 4 agents on 2
+    cores from 100 Hz. Packed, a checkpoint is a handful of members."""
     from ._step import state_to_arrays
 
     arrays = {**rec.arrays(), **state_to_arrays(state)}
@@ -98,19 +106,62 @@ def write_checkpoint(path: Path, state: Any, carry: Carry, k: int, incarnation: 
         value = getattr(carry, name)
         if value is not None:
             arrays[f"ck_{name}"] = np.asarray(value)
-    meta = {"k_last": int(k), "incarnation": int(incarnation)}
+    packed, index = _pack(arrays)
+    # the index as JSON text of plain lists (the metadata's generic encoder walked its
+    # 60 entries value by value, 0.6 ms)
+    meta = {"k_last": int(k), "incarnation": int(incarnation), "packed": json.dumps(index)}
     # no fsync: a checkpoint guards against a killed process, and is rewritten every step
-    atomic_write_npz(path, arrays, meta, durable=False)
+    atomic_write_npz(path, packed, meta, durable=False)
+
+
+def read_checkpoint(path: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """``(arrays, meta)`` of a checkpoint, the arrays by their names again."""
+    packed, meta = read_npz(path)
+    index = meta.pop("packed", None)
+    if index is None:
+        return packed, meta
+    try:
+        return _unpack(packed, json.loads(index)), meta
+    except (KeyError, TypeError, ValueError, IndexError) as exc:
+        raise DataError(f"{path}: corrupt checkpoint index ({exc!r})") from None
+
+
+def _pack(arrays: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """The arrays as one flat array per dtype, ``pack_<j>``, and the index that
+    :func:`_unpack` reads them back with (name, dtype, shape, offset per array)."""
+    flat: dict[str, list[np.ndarray]] = {}
+    size: dict[str, int] = {}
+    entries = []
+    for name, value in arrays.items():
+        a = np.asarray(value)
+        key = a.dtype.str
+        entries.append([name, key, list(a.shape), size.get(key, 0)])
+        flat.setdefault(key, []).append(a.ravel())
+        size[key] = size.get(key, 0) + a.size
+    dtypes = list(flat)
+    packed = {f"pack_{j}": np.concatenate(flat[key]) for j, key in enumerate(dtypes)}
+    return packed, {"dtypes": dtypes, "arrays": entries}
+
+
+def _unpack(packed: dict[str, np.ndarray], index: dict[str, Any]) -> dict[str, np.ndarray]:
+    flat = {key: packed[f"pack_{j}"] for j, key in enumerate(index["dtypes"])}
+    out = {}
+    for name, key, shape, offset in index["arrays"]:
+        count = int(np.prod(shape, dtype=np.int64))
+        part = flat[key][int(offset) : int(offset) + count]
+        if part.size != count or part.dtype.str != key:
+            raise ValueError(f"array {name!r} does not fit its pack")
+        out[name] = part.reshape(shape).copy()
+    return out
 
 
 def restore(path: Path, like: Any, rec: AgentRecord) -> tuple[Any, Carry, int, int] | None:
     """``(state, carry, k_last, incarnation)`` from the checkpoint (the record is
     restored into ``rec``); None when there is none."""
-    from .._io import read_npz
     from ._step import state_from_arrays
 
     try:
-        arrays, meta = read_npz(path)
+        arrays, meta = read_checkpoint(path)
     except (OSError, ValueError):
         return None
     for key in rec.arr:

@@ -40,6 +40,7 @@ def collect(folder: Path, config: Any, base: Path | None, label: str) -> tuple[A
     from ..config import load_plant
     from ..pipeline import build_reference
     from ..trajectory import Trajectory
+    from ._agent_state import read_checkpoint
 
     plant = load_plant(config.plant, base)
     ref = build_reference(config, plant)
@@ -47,9 +48,10 @@ def collect(folder: Path, config: Any, base: Path | None, label: str) -> tuple[A
     ddir = folder / "deploy"
     recs, metas = [], []
     for i in range(N):
-        for path in (ddir / f"agent-{i}.npz", ddir / f"agent-{i}.ckpt.npz"):
+        for path, read in ((ddir / f"agent-{i}.npz", read_npz),
+                           (ddir / f"agent-{i}.ckpt.npz", read_checkpoint)):  # fmt: skip
             if path.is_file():
-                arrays, meta = read_npz(path)
+                arrays, meta = read(path)
                 meta["source"] = path.name
                 break
         else:

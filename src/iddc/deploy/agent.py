@@ -216,21 +216,34 @@ class Agent:
         self.run_id = session["run_id"]
         self.rec = AgentRecord(self.T, self.N, self.n, self.m)
         self.incarnation = 0
+        # the step and the prediction jitted on the controller's array leaves, split off
+        # once: equinox's filter_jit splits the whole controller on every call (0.1 ms
+        # of the prediction's 0.19, 0.12 of the step's 0.50, measured at N = 4)
+        import equinox as eqx
+
+        from ._step import agent_step, own_prediction
+
+        dyn, static = eqx.partition(self.ctrl, eqx.is_array)
+        self._dyn = dyn
+        self._step = jax.jit(
+            lambda d, s, o, own, h: agent_step(eqx.combine(d, static), s, o, own, h)
+        )
+        self._predict = jax.jit(lambda d, s, y: own_prediction(eqx.combine(d, static), s, y))
 
     def compile(self) -> Any:
         """Run init, the predictions and one step on dummy data, so that every jitted
         function is compiled before the agent says it is ready; returns the state."""
         from ..control._base import Observation
-        from ._step import agent_step, model_prediction, own_prediction
+        from ._step import model_prediction
 
         jnp, dt = self.jnp, self.dtype
         y0 = np.asarray(self.plant.y0, float).astype(dt)
         state = _init(self.ctrl, self.reference.astype(dt), y0)
         obs0 = Observation(np.int32(0), y0, np.ones(self.N, bool))
-        own_prediction(self.ctrl, state, y0)
+        self._predict(self._dyn, state, y0)
         model_prediction(self.ctrl, y0, np.zeros((self.N, self.m), dt))
-        _, new, _ = agent_step(self.ctrl, state, obs0, self.own, y0)
-        own_prediction(self.ctrl, new, y0)
+        _, new, _ = self._step(self._dyn, state, obs0, self.own, y0)
+        self._predict(self._dyn, new, y0)
         self._pre = (y0.astype(float), state)
         del jnp
         return state
@@ -286,8 +299,6 @@ class Agent:
     def _loop(self, pubs: dict[str, Any], inbox: _Inbox, start: dict[str, Any], like: Any,
               rejoin: bool, parent: str | None) -> int:  # fmt: skip
         from ..control._base import Observation
-        from ._step import agent_step, own_prediction
-
         i, T, spec, dt, n, m = self.i, self.T, self.spec, self.dtype, self.n, self.m
         r = self.rec
         c = Carry(np.asarray(self.plant.y0, float), i, self.m)
@@ -347,7 +358,7 @@ class Agent:
                 u_i = u_applied
             else:
                 obs = Observation(np.int32(k), c.view_y.astype(dt), valid)
-                u, state, diag = agent_step(self.ctrl, state, obs, self.own, c.heard.astype(dt))
+                u, state, diag = self._step(self._dyn, state, obs, self.own, c.heard.astype(dt))
                 u_i = np.clip(np.asarray(u, float)[i], self.plant.u_lower[i],
                               self.plant.u_upper[i])  # fmt: skip
                 pubs["u"].put(msg.encode(msg.INPUT, i, k, u_i, sent=time.time()))
@@ -355,7 +366,7 @@ class Agent:
             t_u = time.perf_counter()
             c.u_view[i] = u_i
             c.prev_view = np.where(self.rows[:, None], c.view_y, self.full_reference[k])
-            c.pred_next = np.asarray(own_prediction(self.ctrl, state, c.view_y.astype(dt)),
+            c.pred_next = np.asarray(self._predict(self._dyn, state, c.view_y.astype(dt)),
                                      float)[i]  # fmt: skip
             pubs["pred"].put(msg.encode(msg.PREDICTION, i, k + 1, c.pred_next, u_i,
                                         flags=msg.REJOINED if observe else 0, sent=time.time()))
