@@ -299,6 +299,7 @@ class Agent:
     def _loop(self, pubs: dict[str, Any], inbox: _Inbox, start: dict[str, Any], like: Any,
               rejoin: bool, parent: str | None) -> int:  # fmt: skip
         from ..control._base import Observation
+
         i, T, spec, dt, n, m = self.i, self.T, self.spec, self.dtype, self.n, self.m
         r = self.rec
         c = Carry(np.asarray(self.plant.y0, float), i, self.m)
