@@ -100,6 +100,32 @@ def test_a_loop_that_compiles_nothing_traces_nothing_either(ring4) -> None:
     assert kept.y.dtype == jnp.float64 and state.y.dtype == jnp.float32
 
 
+class _Widening32(_Widening):
+    """:class:`_Widening` with every leaf's dtype given (int32 k, float32 y): the same
+    signature in 32- and 64-bit mode, and a state that widens in 64-bit mode only."""
+
+    def init(self, reference: Any, y0: Any) -> Any:
+        s = super().init(reference, y0)
+        return s._replace(k=jnp.asarray(0, jnp.int32), y=jnp.asarray(y0, jnp.float32))
+
+
+def test_the_kept_dtypes_belong_to_the_precision_mode_they_were_found_in() -> None:
+    """The same leaves widen in 64-bit mode and not in 32-bit mode: a 32-bit loop
+    first must not hand its (unwidened) carry to the 64-bit loop after it, whose scan
+    would then refuse a carry whose dtypes change."""
+
+    def probe() -> Any:
+        return _Widening32(u_value=jnp.float32(0.1), nan_at=jnp.int32(-1))
+
+    narrow = iddc.simulate(ring3(), probe(), reference(), 30)
+    with jax.enable_x64(True):
+        wide = iddc.simulate(ring3(), probe(), reference(), 30)
+    assert narrow.ok and wide.ok
+    assert narrow.diagnostics["seen_y"].dtype == np.float32
+    assert wide.diagnostics["seen_y"].dtype == np.float64
+    np.testing.assert_allclose(wide.Y, narrow.Y, rtol=1e-6, atol=1e-6)
+
+
 def test_plants_of_one_family_share_code_across_parameter_draws_and_noise() -> None:
     ref = benchmarks.default_reference("scalable_ring", 20, n_agents=6)
     p0 = benchmarks.make("scalable_ring", n_agents=6, seed=0, noise_std=0.01)
