@@ -306,16 +306,16 @@ def _cast(state: Any, dtypes: list | None) -> Any | None:
 
 def _signature(tree: Any) -> tuple | None:
     """A hashable key for what ``jax.eval_shape`` sees of ``tree``: its structure and,
-    per leaf, an array's shape, dtype and weak type, any other leaf itself, with the
-    settings that change traced dtypes (64-bit mode here, the promotion rules); None
-    when a leaf cannot be hashed."""
+    per leaf, an array's shape, dtype and weak type, any other leaf with its type
+    (``1 == 1.0`` traces as int32 and float32), and the settings that change traced
+    dtypes (64-bit mode here, the promotion rules); None when a leaf cannot be hashed."""
     from ._runtime import x64_enabled
 
     leaves, treedef = jax.tree_util.tree_flatten(tree)
     modes = (x64_enabled(), str(jax.config.jax_numpy_dtype_promotion))
     key = (modes, treedef, *(
         (tuple(x.shape), str(x.dtype), bool(getattr(x, "weak_type", False)))
-        if hasattr(x, "shape") and hasattr(x, "dtype") else x
+        if hasattr(x, "shape") and hasattr(x, "dtype") else (type(x), x)
         for x in leaves
     ))  # fmt: skip
     try:
