@@ -265,13 +265,12 @@ def widened(controller: Controller, state: Any, obs: Observation) -> Any | None:
     on ``ring4_siso`` that trace was 0.09 of its 0.11 s).
     """
     key = _signature((controller, state, obs))
-    if key is None or key not in _WIDENED:
-        dtypes = _widened_dtypes(controller, state, obs)
-        if key is None:
-            return _cast(state, dtypes)
+    if key is None:  # a leaf that cannot be hashed: nothing kept
+        return _cast(state, _widened_dtypes(controller, state, obs))
+    if key not in _WIDENED:  # None (no fixed point) is kept too
         if len(_WIDENED) > 256:
             _WIDENED.clear()
-        _WIDENED[key] = dtypes
+        _WIDENED[key] = _widened_dtypes(controller, state, obs)
     return _cast(state, _WIDENED[key])
 
 

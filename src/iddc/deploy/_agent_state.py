@@ -95,10 +95,10 @@ def write_checkpoint(path: Path, state: Any, carry: Carry, k: int, incarnation: 
     """The state after step k, the carry and the record, atomically (temp + rename).
 
     The arrays (about 60: the record's, the diagnostics', the state's leaves) are
-    written as one flat array per dtype with an index in the metadata: an npz member
-    costs about 70 µs to write, so 60 members took 3.5–4 ms, several times the
-    controller's step, and at one checkpoint a step that alone kept 4 agents on 2
-    cores from 100 Hz. Packed, a checkpoint is a handful of members."""
+    written as one flat array per dtype with an index in the metadata. An npz member
+    costs about 70 µs to write, so 60 of them took 3.5–4 ms, several times the
+    controller's step; with a checkpoint every step, that alone kept 4 agents on 2
+    cores from 100 Hz. Packed, a checkpoint is a handful of members (1.1 ms)."""
     from ._step import state_to_arrays
 
     arrays = {**rec.arrays(), **state_to_arrays(state)}
@@ -135,9 +135,10 @@ def _pack(arrays: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], dict[st
     for name, value in arrays.items():
         a = np.asarray(value)
         key = a.dtype.str
-        entries.append([name, key, list(a.shape), size.get(key, 0)])
+        offset = size.get(key, 0)
+        entries.append([name, key, list(a.shape), offset])
         flat.setdefault(key, []).append(a.ravel())
-        size[key] = size.get(key, 0) + a.size
+        size[key] = offset + a.size
     dtypes = list(flat)
     packed = {f"pack_{j}": np.concatenate(flat[key]) for j, key in enumerate(dtypes)}
     return packed, {"dtypes": dtypes, "arrays": entries}
