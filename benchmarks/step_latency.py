@@ -22,6 +22,14 @@ N ≤ ``--naive-max``, :class:`iddc.testing.NaiveIDDOTTC` (one agent at a time i
 NumPy/SciPy) runs the same step from the same state a few times; the table shows
 the speed-up and the largest difference of U between the two.
 
+Then :class:`iddc.Loop` runs the same controller in closed loop with the plant for
+as many steps: "packed ms" is its compiled program alone (the state and the outputs
+packed into a few buffers, :mod:`iddc.control._packed`) on one state, timed like the
+bare step, and "Loop ms" / "Loop p90" are whole ``loop(y)`` calls, what a real-time
+caller waits for (the hold, the record and the read-back included, the plant's step
+not). ``--fast-compilation`` sets ``iddc.prefer_fast_compilation()``'s XLA flag, as
+the command line does, for every size.
+
 Reported per N: compile time (lower + compile of the step), median and p90 step
 time, the naive median, the speed-up, peak resident memory while compiling and
 stepping (``VmHWM`` after resetting it through ``/proc/self/clear_refs``; the
@@ -194,6 +202,7 @@ def _time_controller(
         jax.block_until_ready(out)
         times.append(time.perf_counter() - t)
     u_batched, s_batched = out
+    _time_loop(ctrl, plant, dtype, repeats, rec)
     rec["repeats"] = repeats
     rec["median_ms"] = 1e3 * float(np.median(times))
     rec["p90_ms"] = 1e3 * float(np.percentile(times, 90))
@@ -225,12 +234,54 @@ def _time_controller(
     return rec
 
 
+def _time_loop(ctrl: Any, plant: Any, dtype: Any, repeats: int, rec: dict[str, Any]) -> None:
+    """The same step as :class:`iddc.Loop` runs it, what a real-time caller gets: its
+    packed program alone on one state (``packed_*``), and whole ``loop(y)`` calls in
+    closed loop with the plant (``loop_*``: the hold, the record and the read-back
+    included; the plant's step not timed)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import iddc
+    from iddc import benchmarks
+    from iddc.control import Observation
+
+    steps = WARMUP_STEPS + repeats
+    ref = benchmarks.default_reference("scalable_ring", steps + 1, n_agents=plant.graph.n_agents)
+    loop = iddc.Loop(ctrl, ref, y0=plant.y0, dtype=dtype)
+    plant_step = jax.jit(plant.step)
+    Y = np.asarray(plant.y0)
+    times = []
+    for k in range(steps):
+        t = time.perf_counter()
+        u = loop(Y)
+        times.append(time.perf_counter() - t)
+        if k == WARMUP_STEPS:  # the packed program, timed on one state like the bare step
+            prog, params, state = loop._prog, loop._params, loop._state
+            obs = Observation(np.asarray(k + 1, np.int32), np.asarray(Y, dtype),
+                              np.ones(plant.graph.n_agents, bool))  # fmt: skip
+            ptimes = []
+            for _ in range(repeats):
+                t = time.perf_counter()
+                jax.block_until_ready(prog(params, state, obs, loop._trips))
+                ptimes.append(time.perf_counter() - t)
+            rec["packed_median_ms"] = 1e3 * float(np.median(ptimes))
+            rec["packed_min_ms"] = 1e3 * float(np.min(ptimes))
+        Y = np.asarray(plant_step(jnp.asarray(Y), jnp.asarray(u)))
+    lt = np.asarray(times[WARMUP_STEPS + 1 :])
+    rec["loop_median_ms"] = 1e3 * float(np.median(lt))
+    rec["loop_p90_ms"] = 1e3 * float(np.percentile(lt, 90))
+    rec["loop_min_ms"] = 1e3 * float(np.min(lt))
+
+
 def _table(records: list[dict[str, Any]], dtype: str) -> None:
     def f(v: Any, fmt: str) -> str:
         return "—" if v is None else format(v, fmt)
 
     header = [
-        "N", "controller", "compile s", "median ms", "p90 ms", "min ms", "naive ms", "speed-up",
+        "N", "controller", "compile s", "median ms", "p90 ms", "min ms", "packed ms",
+        "Loop ms", "Loop p90", "naive ms", "speed-up",
         "peak RSS MB", "XLA temp MB", "max|ΔU|", "load",
     ]  # fmt: skip
     rows = []
@@ -240,7 +291,8 @@ def _table(records: list[dict[str, Any]], dtype: str) -> None:
             n, r.get("controller", "iddottc"), f(r.get("compile_s"), ".1f"),
             f(r.get("median_ms"), ".3f"),
             f(r.get("p90_ms"), ".3f"), f(r.get("min_ms"), ".3f"),
-            f(r.get("naive_median_ms"), ".1f"),
+            f(r.get("packed_median_ms"), ".3f"), f(r.get("loop_median_ms"), ".3f"),
+            f(r.get("loop_p90_ms"), ".3f"), f(r.get("naive_median_ms"), ".1f"),
             f(r.get("speedup"), ".0f") + ("×" if r.get("speedup") else ""),
             f(r.get("peak_rss_mb"), ".0f"), f(r.get("xla_temp_mb"), ".1f"),
             f(r.get("max_abs_dU"), ".1e"), f(r.get("load_average_end"), ".1f"),
@@ -281,6 +333,10 @@ def main(argv: list[str] | None = None) -> int:
         "--controllers", nargs="+", default=["iddottc"], choices=("iddottc", "mpc", "mpc-rti"),
         help="controllers timed on the same model, in the same process",
     )  # fmt: skip
+    p.add_argument(
+        "--fast-compilation", action="store_true",
+        help="call iddc.prefer_fast_compilation() first, as the command line does",
+    )  # fmt: skip
     p.add_argument("--json", type=Path, default=None, help="write the records here")
     p.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -290,6 +346,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     records = []
+    if args.fast_compilation:  # in XLA_FLAGS, which the workers inherit
+        from iddc import prefer_fast_compilation
+
+        args.fast_compilation = prefer_fast_compilation()
     env = {**os.environ, "JAX_PLATFORMS": os.environ.get("JAX_PLATFORMS", "cpu")}
     for n in args.sizes:
         cmd = [
@@ -310,7 +370,7 @@ def main(argv: list[str] | None = None) -> int:
             records.append(rec)
             print(
                 f"N = {rec['n_agents']} {rec['controller']}: median {rec['median_ms']:.3f} ms, "
-                f"p90 {rec['p90_ms']:.3f} ms"
+                f"p90 {rec['p90_ms']:.3f} ms, Loop {rec['loop_median_ms']:.3f} ms"
                 + (f", naive {rec['naive_median_ms']:.1f} ms" if "naive_median_ms" in rec else "")
                 + f" ({wall:.0f} s)",
                 flush=True,
@@ -324,6 +384,8 @@ def main(argv: list[str] | None = None) -> int:
             "plant": "scalable_ring",
             "hidden": [64, 64],
             "dtype": args.dtype,
+            "fast_compilation": bool(args.fast_compilation),
+            "xla_flags": os.environ.get("XLA_FLAGS", ""),
             "cpu_count": os.cpu_count(),
             "machine": platform.processor() or platform.machine(),
             "python": platform.python_version(),

@@ -125,9 +125,9 @@ def test_the_kept_dtypes_belong_to_the_precision_mode_they_were_found_in() -> No
     assert wide.diagnostics["seen_y"].dtype == np.float64
     np.testing.assert_allclose(wide.Y, narrow.Y, rtol=1e-6, atol=1e-6)
     # a Python leaf keys by its type too: 1 == 1.0, but they trace as int32 and float32
-    from iddc._rollout import _signature
+    from iddc._rollout import signature
 
-    assert _signature((1,)) != _signature((1.0,)) and _signature((1,)) == _signature((1,))
+    assert signature((1,)) != signature((1.0,)) and signature((1,)) == signature((1,))
 
 
 def test_plants_of_one_family_share_code_across_parameter_draws_and_noise() -> None:

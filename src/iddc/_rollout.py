@@ -264,7 +264,7 @@ def widened(controller: Controller, state: Any, obs: Observation) -> Any | None:
     structures does not trace the step for them again (for a warm ``IDDOTTC.plus`` loop
     on ``ring4_siso`` that trace was 0.09 of its 0.11 s).
     """
-    key = _signature((controller, state, obs))
+    key = signature((controller, state, obs))
     if key is None:  # a leaf that cannot be hashed: nothing kept
         return _cast(state, _widened_dtypes(controller, state, obs))
     if key not in _WIDENED:  # None (no fixed point) is kept too
@@ -303,7 +303,7 @@ def _cast(state: Any, dtypes: list | None) -> Any | None:
     return treedef.unflatten([a.astype(d) for a, d in zip(leaves, dtypes, strict=True)])
 
 
-def _signature(tree: Any) -> tuple | None:
+def signature(tree: Any) -> tuple | None:
     """A hashable key for what ``jax.eval_shape`` sees of ``tree``: its structure and,
     per leaf, an array's shape, dtype and weak type, any other leaf with its type
     (``1 == 1.0`` traces as int32 and float32), and the settings that change traced
