@@ -164,6 +164,48 @@ def agent_step(
     return u, new, listening.diagnostics(new)
 
 
+class PackedAgent:
+    """Agent i's step (:func:`agent_step`) and prediction (:func:`own_prediction`) as
+    programs on a packed state (:mod:`iddc.control._packed`): the state is a few
+    buffers between steps instead of about 36 arrays, and the step's input and
+    diagnostics come back in one. At N = 4 creating the state's output arrays was
+    most of the agent's step; the numbers are the step's to float rounding.
+
+    ``state`` is packed by :meth:`pack` and looked into (NumPy, in place) by
+    :meth:`unpack`, for the hand-over and the checkpoint."""
+
+    def __init__(self, ctrl: Any, state: Any) -> None:
+        from ..control._packed import Layout, PackedProgram, packer
+
+        dyn, static = eqx.partition(ctrl, eqx.is_array)
+        p_layout, self.layout = Layout.of(dyn), Layout.of(state)
+
+        def step(d: Any, s: Any, o: Observation, own: Any, heard: Any) -> Any:
+            u, new, diag = agent_step(eqx.combine(d, static), s, o, own, heard)
+            return (u, diag), new
+
+        def predict(d: Any, s: Any, y: Any) -> Any:
+            return own_prediction(eqx.combine(d, static), s, y)
+
+        self._step = PackedProgram(step, p_layout, self.layout)
+        self._predict = PackedProgram(predict, p_layout, self.layout, advances=False)
+        self._params = packer(p_layout)(dyn)
+        self.pack = packer(self.layout)
+
+    def unpack(self, packed: Any) -> Any:
+        return self.layout.unpack_host(packed)
+
+    def step(self, packed: Any, obs: Observation, own: Any, heard: Any) -> tuple[Any, Any, Any]:
+        """``(U (N, m), diagnostics, new packed state)``, U and diagnostics as NumPy."""
+        out, new = self._step(self._params, packed, obs, own, heard)
+        u, diag = self._step.out_host(out)
+        return u, diag, new
+
+    def predict(self, packed: Any, y: Any) -> np.ndarray:
+        """:func:`own_prediction` for every row, as NumPy."""
+        return self._predict.out_host(self._predict(self._params, packed, y))
+
+
 def state_to_arrays(state: Any) -> dict[str, np.ndarray]:
     """A controller state (NamedTuple of arrays, possibly nested) as flat numpy arrays."""
     leaves, _ = jax.tree_util.tree_flatten(state)

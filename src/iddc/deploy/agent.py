@@ -216,36 +216,23 @@ class Agent:
         self.run_id = session["run_id"]
         self.rec = AgentRecord(self.T, self.N, self.n, self.m)
         self.incarnation = 0
-        # the step and the prediction jitted on the controller's array leaves, split off
-        # once: equinox's filter_jit splits the whole controller on every call (0.1 ms
-        # of the prediction's 0.19, 0.12 of the step's 0.50, measured at N = 4)
-        import equinox as eqx
-
-        from ._step import agent_step, own_prediction
-
-        dyn, static = eqx.partition(self.ctrl, eqx.is_array)
-        self._dyn = dyn
-        self._step = jax.jit(
-            lambda d, s, o, own, h: agent_step(eqx.combine(d, static), s, o, own, h)
-        )
-        self._predict = jax.jit(lambda d, s, y: own_prediction(eqx.combine(d, static), s, y))
+        self._packed: Any = None  # the step and the prediction, packed (compile)
 
     def compile(self) -> Any:
         """Run init, the predictions and one step on dummy data, so that every jitted
         function is compiled before the agent says it is ready; returns the state."""
         from ..control._base import Observation
-        from ._step import model_prediction
+        from ._step import PackedAgent, model_prediction
 
-        jnp, dt = self.jnp, self.dtype
+        dt = self.dtype
         y0 = np.asarray(self.plant.y0, float).astype(dt)
         state = _init(self.ctrl, self.reference.astype(dt), y0)
         obs0 = Observation(np.int32(0), y0, np.ones(self.N, bool))
-        self._predict(self._dyn, state, y0)
+        self._packed = p = PackedAgent(self.ctrl, state)
         model_prediction(self.ctrl, y0, np.zeros((self.N, self.m), dt))
-        _, new, _ = self._step(self._dyn, state, obs0, self.own, y0)
-        self._predict(self._dyn, new, y0)
+        _, _, new = p.step(p.pack(state), obs0, self.own, y0)
+        p.predict(new, y0)
         self._pre = (y0.astype(float), state)
-        del jnp
         return state
 
     def run(self, *, rejoin: bool = False, standby: bool = False) -> int:
@@ -301,7 +288,7 @@ class Agent:
         from ..control._base import Observation
 
         i, T, spec, dt, n, m = self.i, self.T, self.spec, self.dtype, self.n, self.m
-        r = self.rec
+        r, packed = self.rec, self._packed
         c = Carry(np.asarray(self.plant.y0, float), i, self.m)
         state = None
         k_last = -1
@@ -309,6 +296,7 @@ class Agent:
             restored = restore(self.ckpt, like, r)
             if restored is not None:
                 state, c, k_last, self.incarnation = restored
+                state = packed.pack(state)
                 self.incarnation += 1
         observe = rejoin
         waited = time.perf_counter()
@@ -354,12 +342,13 @@ class Agent:
                                                      c.view_y.astype(dt))  # fmt: skip
                 if k > 0:
                     state = state._replace(k=self.jnp.asarray(k, self.jnp.int32))
+                state = packed.pack(state)
             if observe:  # rejoin: hand the state over to the present, send no input
-                state = self._hand_over(state, k, c.view_y, u_applied)
+                state = packed.pack(self._hand_over(packed.unpack(state), k, c.view_y, u_applied))
                 u_i = u_applied
             else:
                 obs = Observation(np.int32(k), c.view_y.astype(dt), valid)
-                u, state, diag = self._step(self._dyn, state, obs, self.own, c.heard.astype(dt))
+                u, diag, state = packed.step(state, obs, self.own, c.heard.astype(dt))
                 u_i = np.clip(np.asarray(u, float)[i], self.plant.u_lower[i],
                               self.plant.u_upper[i])  # fmt: skip
                 pubs["u"].put(msg.encode(msg.INPUT, i, k, u_i, sent=time.time()))
@@ -367,8 +356,7 @@ class Agent:
             t_u = time.perf_counter()
             c.u_view[i] = u_i
             c.prev_view = np.where(self.rows[:, None], c.view_y, self.full_reference[k])
-            c.pred_next = np.asarray(self._predict(self._dyn, state, c.view_y.astype(dt)),
-                                     float)[i]  # fmt: skip
+            c.pred_next = np.asarray(packed.predict(state, c.view_y.astype(dt))[i], float)
             pubs["pred"].put(msg.encode(msg.PREDICTION, i, k + 1, c.pred_next, u_i,
                                         flags=msg.REJOINED if observe else 0, sent=time.time()))
             r.controlled(k, u_i, c.subst, t_heard - t_pub, t_u - t_heard,
@@ -377,7 +365,7 @@ class Agent:
             k_last = k
             waited = time.perf_counter()
             if k % spec.checkpoint_every == 0:
-                write_checkpoint(self.ckpt, state, c, k, self.incarnation, r)
+                write_checkpoint(self.ckpt, packed.unpack(state), c, k, self.incarnation, r)
         self._finish("completed" if k_last == T else "the plant stopped early", inbox)
         return 0
 
