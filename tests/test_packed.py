@@ -13,7 +13,7 @@ import pytest
 
 import iddc
 from iddc import benchmarks
-from iddc.control import Observation
+from iddc.control import Controller, Observation
 from iddc.control._packed import Layout, PackedProgram, packer, program
 
 
@@ -134,3 +134,40 @@ def test_the_loop_state_is_read_in_place_and_its_step_counter_is_the_loops(ring4
     assert isinstance(loop.state.k, np.ndarray) and int(loop.state.k) == loop.k == 3
     assert loop.state.y_prev.shape == (4, 1)
     np.testing.assert_array_equal(loop.state.y_prev, loop.trajectory().Y[-1].astype(np.float32))
+
+
+class _DitherState(eqx.Module):
+    key: jax.Array
+    u: jax.Array
+
+
+class Dither(Controller):
+    """A random input of its own: a PRNG key in the state (which is never packed)."""
+
+    @property
+    def name(self) -> str:
+        return "dither"
+
+    @property
+    def n_inputs(self) -> int:
+        return 1
+
+    def init(self, reference: jax.Array, y0: jax.Array) -> _DitherState:
+        return _DitherState(jax.random.key(3), jnp.zeros((y0.shape[0], 1), y0.dtype))
+
+    def step(self, state: _DitherState, obs: Observation) -> tuple[jax.Array, _DitherState]:
+        key, sub = jax.random.split(state.key)
+        u = 0.5 * state.u + 0.1 * jax.random.normal(sub, state.u.shape, state.u.dtype)
+        return u, _DitherState(key, u)
+
+
+def test_a_state_with_a_prng_key_loops_packed_as_simulate_does(ring4) -> None:
+    plant = ring4["plant"]
+    loop = iddc.Loop(Dither(), benchmarks.default_reference("ring4_siso", 8), y0=plant.y0)
+    Y = np.asarray(plant.y0)
+    for _ in range(8):
+        Y = np.asarray(plant.step(jnp.asarray(Y), jnp.asarray(loop(Y))))
+    sim = iddc.simulate(plant, Dither(), benchmarks.default_reference("ring4_siso", 8), steps=8)
+    np.testing.assert_array_equal(loop.trajectory(Y).U, sim.U)
+    assert jax.dtypes.issubdtype(loop.state.key.dtype, jax.dtypes.extended)
+    assert isinstance(loop.state.u, np.ndarray)

@@ -24,7 +24,6 @@ from __future__ import annotations
 import types
 from typing import Any
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -32,10 +31,9 @@ import numpy as np
 from . import _rollout
 from ._errors import ParameterError, ParameterTypeError, ShapeError, Status
 from .control._base import Controller, Observation
-from .control._packed import Layout, PackedProgram, packer, program
 from .model._model import dtype_name
 from .reference import check_reference
-from .simulation import _controller_step, hyperparameters
+from .simulation import Stepper, hyperparameters
 from .trajectory import Trajectory
 
 __all__ = ["Loop"]
@@ -111,6 +109,7 @@ class Loop:
         self._trips = np.asarray(1, np.int32)
         self._box = _input_box(controller)
         self._y0 = self._initial(y0)
+        self._stepper = Stepper(controller)
         self.reset()
 
     # ------------------------------------------------------------------ the step
@@ -157,12 +156,8 @@ class Loop:
         obs = Observation(np.asarray(k, np.int32), y_in, ok)
         if state is None:
             state = _rollout.init_controller(self._controller, self._ref_in, jnp.asarray(y_in))
-            state = self._start(state, obs)
-        if self._prog is None:
-            u, state, diag = _controller_step(self._controller, state, obs, self._trips)
-        else:
-            out, state = self._prog(self._params, state, obs, self._trips)
-            u, diag = self._prog.out_host(out)
+            state = self._stepper.start(state, obs)
+        u, state, diag = self._stepper(state, obs, self._trips)
         u = np.array(u, float)
         if not np.all(np.isfinite(u)):
             self._status, self._stopped = _rollout.nonfinite_input(k, u)
@@ -173,32 +168,6 @@ class Loop:
         self._k = k + 1
         return u
 
-    def _start(self, state: Any, obs: Observation) -> Any:
-        """The first step's state, packed for this loop's program (one per controller
-        structure, shared by every Loop: :func:`iddc.control._packed.program`).
-
-        Packed, a step hands a few buffers to and from the program instead of every
-        leaf of the state and the diagnostics: at N = 10 that is most of a call's
-        cost. The program runs the same compiled step (:func:`_controller_step`'s
-        one-trip loop) between the slices that unpack and the copy that packs, and
-        gives :func:`iddc.simulate`'s numbers bitwise (``tests/test_loop.py``). A
-        state without fixed shapes is stepped unpacked."""
-        self._prog = None
-        wide = _rollout.widened(self._controller, state, obs)
-        if wide is None:
-            return state
-        dyn, static = eqx.partition(self._controller, eqx.is_array)
-        p_layout, layout = Layout.of(dyn), Layout.of(wide)
-
-        def fn(d: Any, s: Any, o: Observation, trips: Any) -> Any:
-            u, new, diag = _controller_step(eqx.combine(d, static), s, o, trips)
-            return (u, diag), new
-
-        key = ("iddc.Loop", _rollout.signature((self._controller, wide, obs)))
-        self._prog = program(key, fn, p_layout, layout)
-        self._params = packer(p_layout)(dyn)
-        return packer(layout)(wide)
-
     def reset(self, y0: Any = None) -> None:
         """Start again at k = 0 with the controller's initial state (built from the next
         measurement); the record is cleared. ``y0`` replaces the stand-in for a lost
@@ -206,8 +175,7 @@ class Loop:
         if y0 is not None:
             self._y0 = self._initial(y0)
         self._k = 0
-        self._state: Any = None  # packed (see _start) where self._prog is set
-        self._prog: PackedProgram | None = None
+        self._state: Any = None  # packed, where the stepper packs it
         self._diag: dict[str, Any] = {}
         self._last_valid = self._y0
         self._Y: list[np.ndarray] = []
@@ -227,9 +195,7 @@ class Loop:
 
     @property
     def state(self) -> Any:
-        if self._prog is not None and self._state is not None:
-            return self._prog.layout.unpack_host(self._state)
-        return self._state
+        return self._stepper.unpack(self._state)
 
     @property
     def diagnostics(self) -> dict[str, np.ndarray]:

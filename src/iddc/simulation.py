@@ -56,6 +56,62 @@ def _controller_step(
     return u, state, controller.diagnostics(state)
 
 
+class Stepper:
+    """:func:`_controller_step` for a loop that calls it once per sample, on a packed
+    state: the step-by-step loop of :func:`simulate` and :class:`iddc.Loop` use it.
+
+    :meth:`start` takes the controller's initial state and returns it packed (one
+    buffer per dtype, :mod:`iddc.control._packed`); each call then hands a few
+    buffers to the program and back instead of every leaf of the state and the
+    diagnostics, which at N = 10 was most of a step's cost. The program runs the
+    same one-trip loop between the slices that unpack and the copy that packs, and
+    gives the compiled scan's numbers bitwise (``tests/test_loop.py``). Programs are
+    kept per controller structure, shared by every loop. A state without fixed
+    shapes is stepped unpacked.
+    """
+
+    def __init__(self, controller: Controller) -> None:
+        self.controller = controller
+        self._prog: Any = None
+        self._params: Any = None
+
+    def start(self, state: Any, obs: Observation) -> Any:
+        """The initial ``state``, widened and packed for this controller's program."""
+        from .control._packed import Layout, packer, program
+
+        self._prog = None
+        wide = _rollout.widened(self.controller, state, obs)
+        if wide is None:
+            return state
+        dyn, static = eqx.partition(self.controller, eqx.is_array)
+        p_layout, layout = Layout.of(dyn), Layout.of(wide)
+
+        def fn(d: Any, s: Any, o: Observation, trips: Any) -> Any:
+            u, new, diag = _controller_step(eqx.combine(d, static), s, o, trips)
+            return (u, diag), new
+
+        key = ("iddc.Stepper", _rollout.signature((self.controller, wide, obs)))
+        self._prog = program(key, fn, p_layout, layout)
+        self._params = packer(p_layout)(dyn)
+        return packer(layout)(wide)
+
+    def __call__(self, state: Any, obs: Observation, trips: Any) -> tuple[Any, Any, Any]:
+        """``(U, new state, diagnostics)``; U and the diagnostics as NumPy arrays."""
+        if self._prog is None:
+            u, state, diag = _controller_step(self.controller, state, obs, trips)
+            return np.asarray(u), state, {key: np.asarray(v) for key, v in diag.items()}
+        out, state = self._prog(self._params, state, obs, trips)
+        u, diag = self._prog.out_host(out)
+        return u, state, diag
+
+    def unpack(self, state: Any) -> Any:
+        """A state from :meth:`__call__` as the controller's tree (NumPy leaves, read
+        in place, where it is packed)."""
+        if self._prog is None or state is None:
+            return state
+        return self._prog.layout.unpack_host(state)
+
+
 def _check_arguments(
     plant: Any, controller: Any, steps: Any, seed: Any, divergence_bound: Any,
     measurement_fault: Any,
@@ -300,7 +356,7 @@ def _run_loop(
     Ys, Yms, Us, helds, diags = [Y], [], [], [], []
     status, message = Status.SUCCESS, Status.SUCCESS.message
     last_valid = Y.copy()  # the preset initial output stands in for a lost y(0)
-    state = None
+    state, stepper, trips = None, Stepper(controller), np.asarray(1, np.int32)
     windows = plant._windowed  # the true past windows, Y(-j) = Y(0) and U(-j) = 0
     y_past, u_past = _lagged.initial_past(plant, Y, np) if windows else (None, None)
     for k in range(steps + 1):
@@ -322,13 +378,14 @@ def _run_loop(
         helds.append(~valid)
         if k == steps:
             break
+        obs = Observation(np.asarray(k, np.int32), y_meas.astype(dtype), valid)
         if state is None:
             state = _rollout.init_controller(
                 controller, np.asarray(ref, dtype), jnp.asarray(y_meas, dtype)
             )
-        obs = Observation(jnp.asarray(k, jnp.int32), jnp.asarray(y_meas, dtype), jnp.asarray(valid))
-        u, state, diag = _controller_step(controller, state, obs, jnp.asarray(1, jnp.int32))
-        u = np.asarray(u, float)
+            state = stepper.start(state, obs)
+        u, state, diag = stepper(state, obs, trips)
+        u = np.array(u, float)
         if not np.all(np.isfinite(u)):
             status, message = _rollout.nonfinite_input(k, u)
             break

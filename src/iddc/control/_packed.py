@@ -8,10 +8,11 @@ returns such a state took 0.19–0.31 ms, one with a single output 0.05 ms).
 
 :class:`Layout` packs a pytree's small, strongly typed leaves into one flat buffer
 per dtype, in flatten order, and leaves the rest as they are: large arrays (whose
-copy would cost more than handing them over) and weakly typed scalars such as the
-hyper-parameters (whose weak type must survive). :class:`PackedProgram` compiles
-``fn(params, state, *args) -> (out, new_state)`` as a program that takes the
-params and the state packed and returns ``out`` and the new state packed. A loop
+copy would cost more than handing them over), weakly typed scalars such as the
+hyper-parameters (whose weak type must survive) and PRNG keys.
+:class:`PackedProgram` compiles ``fn(params, state, *args) -> (out, new_state)`` as a
+program that takes the params and the state packed and returns ``out`` and the new
+state packed. A loop
 keeps the state packed from one call to the next, and reads the outputs and the
 state on the host, in place (:meth:`Layout.unpack_host`), when it needs them.
 
@@ -70,7 +71,7 @@ class Layout:
         loose = 0
         for kind in map(_kind, leaves):
             shape, dtype, weak = kind
-            if weak or prod(shape) > limit:
+            if weak or prod(shape) > limit or not isinstance(dtype, np.dtype):
                 slots.append((-1, loose, shape))
                 loose += 1
                 continue
@@ -120,9 +121,10 @@ class Layout:
 
     def unpack_host(self, packed: tuple[Sequence[Any], Sequence[Any]]) -> Any:
         """The tree as NumPy arrays, read in place from the host's buffers (no
-        program runs; the packed leaves are views of one host copy per buffer)."""
+        program runs; the packed leaves are views of one host copy per buffer). A
+        PRNG key, which NumPy cannot hold, stays a JAX array."""
         buffers = tuple(np.asarray(b) for b in packed[0])
-        loose = tuple(np.asarray(x) for x in packed[1])
+        loose = tuple(x if _is_key(x) else np.asarray(x) for x in packed[1])
         return self._unpack((buffers, loose), lambda b, o, n: b[o : o + n])
 
     def _unpack(self, packed: Any, take: Callable[[Any, int, int], Any]) -> Any:
@@ -141,10 +143,16 @@ class Layout:
         return jax.tree_util.tree_unflatten(self.treedef, leaves)
 
 
+def _is_key(leaf: Any) -> bool:
+    return hasattr(leaf, "dtype") and jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.extended)
+
+
 def _kind(leaf: Any) -> tuple[tuple[int, ...], np.dtype, bool]:
     if not (hasattr(leaf, "shape") and hasattr(leaf, "dtype")):
         leaf = jnp.asarray(leaf)  # a Python number: weakly typed, as jit would see it
     shape = tuple(int(d) for d in leaf.shape)
+    if jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.extended):  # a PRNG key: never packed
+        return shape, leaf.dtype, bool(getattr(leaf, "weak_type", False))
     dtype = jax.dtypes.canonicalize_dtype(leaf.dtype)  # a NumPy float64 is float32 in 32-bit mode
     return shape, np.dtype(dtype), bool(getattr(leaf, "weak_type", False))
 
