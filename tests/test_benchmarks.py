@@ -333,10 +333,13 @@ def test_scalable_ring_seed_and_degrees() -> None:
         assert plant.graph.in_degrees.tolist() == [degree] * n_agents
 
 
-def test_scalable_ring_at_ten_thousand_agents() -> None:
+def test_scalable_ring_at_a_hundred_thousand_agents_without_a_dense_graph() -> None:
     N = scalable_ring.MAX_AGENTS
+    assert N == 100_000
     plant = benchmarks.make("scalable_ring", n_agents=N, seed=7)
     assert plant.n_agents == N and plant.graph.max_degree == 3
+    assert plant.graph._dense is None  # 10 GB as a dense int8 matrix
+    assert plant.graph.neighbours(0) == (N // 2, N - 2, N - 1)
     rng = np.random.default_rng(6)
     U = rng.uniform(plant.u_lower, plant.u_upper).astype(np.float32)
     Y1 = plant.step(jnp.asarray(plant.y0, jnp.float32), U)

@@ -15,6 +15,10 @@ in-degree ``d_max``: :attr:`Graph.neighbour_index` is ``(N, d_max)`` (padding
 slots point at the agent itself) and :attr:`Graph.neighbour_mask` marks the real
 slots. The *support* of agent i, ``S_i = [i, N_i...]``, is the set of column blocks
 on which block row i of Ĝ, Ǧ and the gain B can be non-zero (docs/algorithm.md §4.7).
+
+A graph is kept as its edge list. :meth:`Graph.from_edges` and :meth:`Graph.circulant`
+never build the (N, N) matrix, which at N = 100,000 would be 10 GB;
+:attr:`Graph.adjacency` builds it on first use.
 """
 
 from __future__ import annotations
@@ -92,14 +96,32 @@ class Graph:
             raise GraphError(f"adjacency entries must be 0 or 1; found {bad}")
         a = raw.astype(np.int8, copy=raw.dtype != np.int8)
         del raw, ok
-        loops = np.flatnonzero(np.diag(a))
+        rows, cols = np.nonzero(a)  # row-major: neighbours come out in ascending order
+        self._build(a.shape[0], rows, cols, allow_unreachable)
+        a.setflags(write=False)
+        self._dense = a
+
+    @classmethod
+    def _from_pairs(cls, n_agents: int, rows: np.ndarray, cols: np.ndarray,
+                    allow_unreachable: bool = False) -> Graph:  # fmt: skip
+        """The graph of edges ``(rows[e], cols[e])`` (in range, repeats allowed), built
+        without the dense (N, N) matrix: what lets a graph of 100,000 agents exist."""
+        rows, cols = np.asarray(rows, np.int64), np.asarray(cols, np.int64)
+        flat = np.unique(rows * n_agents + cols)  # sorted row-major, repeats merged
+        g = cls.__new__(cls)
+        g._build(n_agents, flat // n_agents, flat % n_agents, allow_unreachable)
+        g._dense = None
+        return g
+
+    def _build(self, n_agents: int, rows: np.ndarray, cols: np.ndarray,
+               allow_unreachable: bool) -> None:  # fmt: skip
+        """Everything from the edge list, sorted row-major (i receives y_j)."""
+        loops = np.unique(rows[rows == cols])
         if loops.size:
             raise GraphError(
                 f"self-loops are not allowed (A[i, i] must be 0); agents with a self-loop: "
                 f"{loops.tolist()}"
             )
-        n_agents = a.shape[0]
-        rows, cols = np.nonzero(a)  # row-major: neighbours come out in ascending order
         degrees = np.bincount(rows, minlength=n_agents).astype(int)
         lonely = np.flatnonzero(degrees == 0)
         if lonely.size and n_agents > 1:
@@ -107,27 +129,27 @@ class Graph:
                 f"every agent of a graph of N >= 2 agents needs at least one neighbour (a row "
                 f"of A with a 1); agents without a neighbour: {lonely.tolist()}"
             )
-        self._a = a
-        self._a.setflags(write=False)
         if not allow_unreachable:
             _check_strongly_connected(rows, cols, n_agents)
+        self._n = int(n_agents)
+        self._rows, self._cols = rows.astype(np.int32), cols.astype(np.int32)
         starts = np.concatenate([[0], np.cumsum(degrees)])
+        flat_cols = self._cols.tolist()
         self._neighbours = tuple(
-            tuple(cols[starts[i] : starts[i + 1]].tolist()) for i in range(n_agents)
+            tuple(flat_cols[starts[i] : starts[i + 1]]) for i in range(n_agents)
         )
         self._degrees = degrees
-        self._degrees.setflags(write=False)
         d_max = int(degrees.max())
         slot = np.arange(rows.size) - starts[rows]
         index = np.repeat(np.arange(n_agents, dtype=np.int32)[:, None], d_max, axis=1)
         mask = np.zeros((n_agents, d_max), dtype=bool)
         index[rows, slot] = cols
         mask[rows, slot] = True
-        for arr in (index, mask):
+        for arr in (index, mask, self._degrees, self._rows, self._cols):
             arr.setflags(write=False)
         self._index, self._mask = index, mask
         self._allow_unreachable = bool(allow_unreachable)
-        self._hash = hash((self._a.shape, self._a.tobytes()))
+        self._hash = hash((self._n, self._rows.tobytes(), self._cols.tobytes()))
 
     # ------------------------------------------------------------------ builders
     @classmethod
@@ -139,12 +161,12 @@ class Graph:
         ``from_edges(1, [])`` is the single agent (:meth:`single`).
         """
         _check_count(n_agents, 1)
-        a = np.zeros((int(n_agents), int(n_agents)), np.int8)
         try:
             edges = list(edges)
         except TypeError as exc:
             raise GraphError(f"edges must be an iterable of pairs (i, j); got {edges!r}") from exc
-        for edge in edges:
+        pairs = np.zeros((len(edges), 2), np.int64)
+        for e, edge in enumerate(edges):
             if isinstance(edge, str | bytes) or not hasattr(edge, "__len__") or len(edge) != 2:
                 raise GraphError(f"each edge must be a pair (i, j); got {edge!r}")
             if not all(isinstance(v, Integral) and not isinstance(v, bool) for v in edge):
@@ -152,8 +174,8 @@ class Graph:
             i, j = (int(v) for v in edge)
             if not (0 <= i < n_agents and 0 <= j < n_agents):
                 raise GraphError(f"edge {edge!r} names an agent outside 0..{n_agents - 1}")
-            a[i, j] = 1
-        return cls(a, allow_unreachable=allow_unreachable)
+            pairs[e] = i, j
+        return cls._from_pairs(int(n_agents), pairs[:, 0], pairs[:, 1], allow_unreachable)
 
     @classmethod
     def from_networkx(cls, g: nx.DiGraph, *, allow_unreachable: bool = False) -> Graph:
@@ -222,9 +244,7 @@ class Graph:
             raise GraphError(f"offsets {list(offsets)!r} give no edge (all are 0 mod N)")
         rows = np.repeat(np.arange(n_agents), len(offs))
         cols = (rows - np.tile(offs, n_agents)) % n_agents
-        a = np.zeros((n_agents, n_agents), np.int8)
-        a[rows, cols] = 1
-        return cls(a)
+        return cls._from_pairs(int(n_agents), rows, cols)
 
     @classmethod
     def random_strongly_connected(cls, n_agents: int, *, p: float = 0.3, seed: int = 0) -> Graph:
@@ -248,12 +268,24 @@ class Graph:
     @property
     def n_agents(self) -> int:
         """Number of agents N."""
-        return self._a.shape[0]
+        return self._n
 
     @property
     def adjacency(self) -> np.ndarray:
-        """The (N, N) 0/1 adjacency matrix (read-only)."""
-        return self._a
+        """The (N, N) 0/1 int8 adjacency matrix (read-only), built on first use for a
+        graph given by its edges (N² bytes: 10 GB at N = 100,000; :attr:`edges` is
+        the same graph in O(edges))."""
+        if self._dense is None:
+            a = np.zeros((self._n, self._n), np.int8)
+            a[self._rows, self._cols] = 1
+            a.setflags(write=False)
+            self._dense = a
+        return self._dense
+
+    @property
+    def edges(self) -> np.ndarray:
+        """(E, 2) int32 pairs ``(i, j)``, agent i receives ``y_j``, sorted row-major."""
+        return np.stack([self._rows, self._cols], axis=1)
 
     @property
     def in_degrees(self) -> np.ndarray:
@@ -271,7 +303,7 @@ class Graph:
 
         The single agent's row is 0 (an average over no neighbours contributes nothing).
         """
-        return self._a * self.Lambda.diagonal()[:, None]
+        return self.adjacency * self.Lambda.diagonal()[:, None]
 
     @property
     def Lambda(self) -> np.ndarray:  # the paper's symbol Λ
@@ -338,13 +370,16 @@ class Graph:
             raise GraphError(f"malformed graph description: {exc}") from exc
 
     def __eq__(self, other: object) -> bool:
-        return isinstance(other, Graph) and np.array_equal(self._a, other._a)
+        return (
+            isinstance(other, Graph) and self._n == other._n
+            and np.array_equal(self._rows, other._rows) and np.array_equal(self._cols, other._cols)
+        )  # fmt: skip
 
     def __hash__(self) -> int:
         return self._hash
 
     def __repr__(self) -> str:
-        edges = int(self._a.sum())
+        edges = int(self._rows.size)
         return f"Graph(n_agents={self.n_agents}, edges={edges}, max_degree={self.max_degree})"
 
 

@@ -17,7 +17,7 @@ name                N   n   m   what
                                 example
 ``underactuated``   4   2   1   two outputs, one input (m < n)
 ``formation``       6   2   2   planar vehicles keeping a moving hexagon
-``scalable_ring``   N   2   2   any N in 1..10 000, circulant graph, for speed
+``scalable_ring``   N   2   2   any N in 1..100 000, circulant graph, for speed
 ==================  ==  ==  ==  ====================================================
 
 The MFAC book's own plants (Hou & Jin, *Model Free Adaptive Control: Theory and

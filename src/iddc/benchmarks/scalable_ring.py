@@ -26,9 +26,9 @@ Assumption A2: ``∂f_i/∂u_i = [[g1_i (1 + 0.2 tanh² y_i1), w_i (1 − tanh²
 [w_i (1 − tanh² u_i1), g2_i (1 + 0.2 tanh² y_i2)]]`` has determinant
 ``>= 0.8² − 0.3² > 0.5``.
 
-Cost: the step and the Jacobian blocks are vectorised over agents (O(N)); building
-the plant is dominated by :class:`~iddc.Graph`, which stores a dense N×N adjacency
-(int8, 100 MB at N = 10 000).
+Cost: the step and the Jacobian blocks are vectorised over agents (O(N)), and so is
+building the plant: its :class:`~iddc.Graph` is built from its 3N edges, never as the
+dense N×N adjacency (0.4 s and about 100 MB at N = 100 000).
 
 Default reference: ``y*_i1(k) = 0.6 sin(2πk/80 + 2πi/N)``,
 ``y*_i2(k) = 0.6 cos(2πk/80 + 2πi/N)`` (a wave travelling round the ring).
@@ -53,13 +53,13 @@ from ._common import BenchmarkInfo, as_dtype, check_seed, degrees_of, neighbour_
 
 __all__ = ["INFO", "MAX_AGENTS", "default_reference", "make"]
 
-MAX_AGENTS = 10_000
+MAX_AGENTS = 100_000
 U_MAX = 1.0
 Y_MAX = 3.0
 
 INFO = BenchmarkInfo(
     name="scalable_ring",
-    description="N (1..10 000) heterogeneous 2x2 agents on a circulant graph with 3 "
+    description="N (1..100 000) heterogeneous 2x2 agents on a circulant graph with 3 "
     "neighbours each, for speed benchmarks (own construction)",
     n_agents=100,
     n=2,
@@ -77,8 +77,7 @@ def _check_agents(n_agents: Any) -> int:
         or not 1 <= int(n_agents) <= MAX_AGENTS
     ):
         raise ParameterError(
-            f"n_agents must be an int in 1..{MAX_AGENTS} (the graph stores a dense N x N "
-            f"adjacency); got {n_agents!r}"
+            f"n_agents must be an int in 1..{MAX_AGENTS}; got {n_agents!r}"
         )
     return int(n_agents)
 
@@ -121,7 +120,7 @@ def make(*, noise_std: float = 0.0, n_agents: int = 100, seed: int = 0) -> Plant
     noise_std : float or array_like of shape (2,)
         Standard deviation of the additive measurement noise.
     n_agents : int
-        N, from 1 (a single agent, no coupling) to 10 000.
+        N, from 1 (a single agent, no coupling) to 100 000.
     seed : int
         Seed of the heterogeneous parameters.
 
