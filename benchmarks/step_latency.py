@@ -258,7 +258,7 @@ def _time_loop(ctrl: Any, plant: Any, dtype: Any, repeats: int, rec: dict[str, A
         u = loop(Y)
         times.append(time.perf_counter() - t)
         if k == WARMUP_STEPS:  # the packed program, timed on one state like the bare step
-            prog, params, state = loop._prog, loop._params, loop._state
+            prog, params, state = loop._stepper.program, loop._stepper.params, loop._state
             obs = Observation(np.asarray(k + 1, np.int32), np.asarray(Y, dtype),
                               np.ones(plant.graph.n_agents, bool))  # fmt: skip
             ptimes = []

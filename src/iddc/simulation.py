@@ -72,14 +72,15 @@ class Stepper:
 
     def __init__(self, controller: Controller) -> None:
         self.controller = controller
-        self._prog: Any = None
-        self._params: Any = None
+        #: the packed program (None: the state is stepped unpacked) and its packed params
+        self.program: Any = None
+        self.params: Any = None
 
     def start(self, state: Any, obs: Observation) -> Any:
         """The initial ``state``, widened and packed for this controller's program."""
         from .control._packed import Layout, packer, program
 
-        self._prog = None
+        self.program = None
         wide = _rollout.widened(self.controller, state, obs)
         if wide is None:
             return state
@@ -91,25 +92,25 @@ class Stepper:
             return (u, diag), new
 
         key = ("iddc.Stepper", _rollout.signature((self.controller, wide, obs)))
-        self._prog = program(key, fn, p_layout, layout)
-        self._params = packer(p_layout)(dyn)
+        self.program = program(key, fn, p_layout, layout)
+        self.params = packer(p_layout)(dyn)
         return packer(layout)(wide)
 
     def __call__(self, state: Any, obs: Observation, trips: Any) -> tuple[Any, Any, Any]:
         """``(U, new state, diagnostics)``; U and the diagnostics as NumPy arrays."""
-        if self._prog is None:
+        if self.program is None:
             u, state, diag = _controller_step(self.controller, state, obs, trips)
             return np.asarray(u), state, {key: np.asarray(v) for key, v in diag.items()}
-        out, state = self._prog(self._params, state, obs, trips)
-        u, diag = self._prog.out_host(out)
+        out, state = self.program(self.params, state, obs, trips)
+        u, diag = self.program.out_host(out)
         return u, state, diag
 
     def unpack(self, state: Any) -> Any:
         """A state from :meth:`__call__` as the controller's tree (NumPy leaves, read
         in place, where it is packed)."""
-        if self._prog is None or state is None:
+        if self.program is None or state is None:
             return state
-        return self._prog.layout.unpack_host(state)
+        return self.program.layout.unpack_host(state)
 
 
 def _check_arguments(
