@@ -75,6 +75,16 @@ def test_a_step_that_changes_its_state_dtype_is_refused() -> None:
         prog(prog.params_layout.pack(jnp.zeros(2)), prog.layout.pack(state))
 
 
+def test_a_program_whose_output_layout_would_change_is_refused() -> None:
+    prog = PackedProgram(lambda p, s, x: (x * 2, s), Layout.of(jnp.zeros(1)),
+                         Layout.of({"a": jnp.zeros(2)}))  # fmt: skip
+    pp, ps = prog.params_layout.pack(jnp.zeros(1)), prog.layout.pack({"a": jnp.zeros(2)})
+    out, _ = prog(pp, ps, jnp.ones(3))
+    assert prog.out_host(out).tolist() == [2.0, 2.0, 2.0]
+    with pytest.raises(ValueError, match="one program per argument signature"):
+        prog(pp, ps, jnp.ones(4, jnp.int32))
+
+
 def test_programs_are_kept_per_key_and_layouts() -> None:
     p_lay, lay = Layout.of(jnp.zeros(2)), Layout.of({"a": jnp.zeros(3)})
 

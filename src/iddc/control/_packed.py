@@ -189,7 +189,13 @@ class PackedProgram:
         def packed(pp: Any, ps: Any, *args: Any) -> Any:
             result = fn(params_layout.unpack(pp), layout.unpack(ps), *args)
             out, new = result if advances else (result, None)
-            self.out_layout = Layout.of(out)
+            out_layout = Layout.of(out)
+            if self.out_layout is not None and out_layout != self.out_layout:
+                raise ValueError(
+                    "a PackedProgram called with arguments that change its output's "
+                    "layout: make one program per argument signature"
+                )
+            self.out_layout = out_layout
             if not advances:
                 return self.out_layout.pack(out)
             layout.check(new, "new state")
