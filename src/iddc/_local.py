@@ -290,28 +290,47 @@ class AgentMap:
 
 
 def chunked_map(fn: Callable[..., object], n_agents: int, chunk: int, *args: object) -> object:
-    """Apply ``fn`` to agents in chunks of at most ``chunk`` (a ``lax.map`` over chunks).
+    """Apply ``fn`` to agents in chunks of at most ``chunk`` (a loop over chunks).
 
     Every leaf of ``args`` has a leading axis of length N; ``fn`` receives the same
     structure with leading axis ``c`` and returns a pytree of such arrays. The chunks
     are balanced, ``c = ⌈N / ⌈N / chunk⌉⌉``, so that N = 10,000 with ``chunk=1024``
-    runs 10 chunks of 1,000 and needs no padding (padding concatenates a copy of every
-    leaf, the weights included, each call). Otherwise N is padded to a multiple of c
-    with copies of agent 0 (their results are dropped), so the result is exactly
-    ``fn`` on all agents, whatever ``chunk``.
+    runs 10 chunks of 1,000: the arguments are then reshaped (free) and mapped over.
+    Where c does not divide N the last chunk starts at N − c and overlaps the one
+    before it (its first agents are computed twice, the same way; each agent's row
+    depends on that agent's leaves only). Padding N up to a multiple of c instead
+    concatenated a copy of every leaf, the weights included, on every call: at
+    N = 100,000 (98 chunks of 1,021) that was 4.1 GB of temporaries and a step of
+    5.3 s, against 139 MB at N = 40,000 (no padding).
     """
     n_chunks = -(-n_agents // chunk)
     chunk = -(-n_agents // n_chunks)
-    pad = n_chunks * chunk - n_agents
+    if n_chunks * chunk == n_agents:
 
-    def split(a: jax.Array) -> jax.Array:
-        if pad:
-            a = jnp.concatenate([a, jnp.broadcast_to(a[:1], (pad, *a.shape[1:]))], axis=0)
-        return a.reshape(n_chunks, chunk, *a.shape[1:])
+        def split(a: jax.Array) -> jax.Array:
+            return a.reshape(n_chunks, chunk, *a.shape[1:])
 
-    def join(a: jax.Array) -> jax.Array:
-        return a.reshape(n_chunks * chunk, *a.shape[2:])[:n_agents]
+        out = jax.lax.map(lambda c: fn(*c), jax.tree_util.tree_map(split, args))
+        return jax.tree_util.tree_map(lambda a: a.reshape(n_agents, *a.shape[2:]), out)
 
-    chunks = jax.tree_util.tree_map(split, args)
-    out = jax.lax.map(lambda c: fn(*c), chunks)
-    return jax.tree_util.tree_map(join, out)
+    starts = np.minimum(np.arange(n_chunks) * chunk, n_agents - chunk).astype(np.int32)
+
+    def take(i: jax.Array) -> object:
+        start = jnp.asarray(starts)[i]
+        return jax.tree_util.tree_map(
+            lambda a: jax.lax.dynamic_slice_in_dim(a, start, chunk, axis=0), args
+        )  # fmt: skip
+
+    shapes = jax.eval_shape(lambda c: fn(*c), take(jnp.int32(0)))
+    init = jax.tree_util.tree_map(
+        lambda s: jnp.zeros((n_agents, *s.shape[1:]), s.dtype), shapes
+    )  # fmt: skip
+
+    def body(i: jax.Array, acc: object) -> object:
+        start = jnp.asarray(starts)[i]
+        return jax.tree_util.tree_map(
+            lambda o, r: jax.lax.dynamic_update_slice_in_dim(o, r, start, axis=0),
+            acc, fn(*take(i)),
+        )  # fmt: skip
+
+    return jax.lax.fori_loop(0, n_chunks, body, init)
