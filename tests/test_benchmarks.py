@@ -296,7 +296,7 @@ def test_unknown_option_names_it_and_the_valid_ones() -> None:
     ("name", "options", "match"),
     [
         ("scalable_ring", {"n_agents": 0}, r"n_agents must be an int in 1\.\.10000.*got 0"),
-        ("scalable_ring", {"n_agents": 10_001}, r"got 10001"),
+        ("scalable_ring", {"n_agents": 100_001}, r"got 100001"),
         ("scalable_ring", {"n_agents": 12.0}, r"got 12\.0"),
         ("scalable_ring", {"seed": -1}, r"seed must be a non-negative int; got -1"),
         ("mfac_net_siso", {"gamma": 0.0}, r"gamma must be a finite real > 0.*A2.*got 0\.0"),

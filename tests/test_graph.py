@@ -54,3 +54,11 @@ def test_a_circulant_of_a_hundred_thousand_agents_is_built_from_its_edges() -> N
     small = Graph.circulant(6, [1, 3])
     np.testing.assert_array_equal(small.adjacency, Graph(small.adjacency).adjacency)
     assert small.adjacency[0].tolist() == [0, 0, 0, 1, 0, 1]  # agent 0 hears 5 and 3
+
+
+def test_the_callers_matrix_is_neither_kept_nor_made_read_only() -> None:
+    a = np.array([[0, 1], [1, 0]], np.int8)
+    g = Graph(a)
+    assert a.flags.writeable and not g.adjacency.flags.writeable
+    a[0, 1] = 0  # the graph keeps its own copy
+    assert g.neighbours(0) == (1,) and g.adjacency[0, 1] == 1

@@ -94,7 +94,7 @@ class Graph:
         if not ok.all():
             bad = sorted({float(v) for v in raw[~ok].ravel()[:50]}, key=str)[:5]
             raise GraphError(f"adjacency entries must be 0 or 1; found {bad}")
-        a = raw.astype(np.int8, copy=raw.dtype != np.int8)
+        a = raw.astype(np.int8)  # a copy: the caller's array is never made read-only
         del raw, ok
         rows, cols = np.nonzero(a)  # row-major: neighbours come out in ascending order
         self._build(a.shape[0], rows, cols, allow_unreachable)

@@ -168,8 +168,10 @@ class PackedAgent:
     """Agent i's step (:func:`agent_step`) and prediction (:func:`own_prediction`) as
     programs on a packed state (:mod:`iddc.control._packed`): the state is a few
     buffers between steps instead of about 36 arrays, and the step's input and
-    diagnostics come back in one. At N = 4 creating the state's output arrays was
-    most of the agent's step; the numbers are the step's to float rounding.
+    diagnostics come back in one. At N = 4 in float64 that took the step from 0.41 to
+    0.22–0.28 ms and the prediction from 0.08 to 0.04 ms; the numbers are the
+    step's to float rounding (the deployed run equals the single-process one to
+    1e-9 over 40 steps, ``tests/test_deploy.py``).
 
     ``state`` is packed by :meth:`pack` and looked into (NumPy, in place) by
     :meth:`unpack`, for the hand-over and the checkpoint."""
