@@ -365,27 +365,6 @@ def test_chunk_size_does_not_change_results(norm):
         )
 
 
-@pytest.mark.parametrize("n_agents,chunk", [(13, 5), (12, 5), (12, 4), (7, 7), (1, 3)])
-def test_chunked_map_is_the_map_over_all_agents_with_or_without_overlap(n_agents, chunk):
-    """Per-agent work in chunks equals it on all agents at once, bitwise: where the
-    chunk does not divide N (13 in chunks of 5: starts 0, 5, 8) the last chunk
-    overlaps the one before it instead of padding every leaf with copies."""
-    from iddc._local import chunked_map
-
-    rng = np.random.default_rng(0)
-    w = jnp.asarray(rng.normal(size=(n_agents, 3, 4)), jnp.float32)
-    x = jnp.asarray(rng.normal(size=(n_agents, 4)), jnp.float32)
-
-    def fn(w, x):
-        h = jnp.tanh(jnp.einsum("aij,aj->ai", w, x))
-        return {"h": h, "s": h.sum(1) * x[:, 0]}
-
-    whole = jax.jit(fn)(w, x)
-    parts = jax.jit(lambda w, x: chunked_map(fn, n_agents, chunk, w, x))(w, x)
-    for key in ("h", "s"):
-        np.testing.assert_array_equal(np.asarray(parts[key]), np.asarray(whole[key]), key)
-
-
 @functools.cache
 def _sine_plant() -> Plant:
     def local(y, phi, u):

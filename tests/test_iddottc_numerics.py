@@ -2,8 +2,9 @@
 reference: the bounded scalar minimiser and the interpolated root-or-minimum search of
 (39)/(49) (polynomials, a dense grid, convergence in the number of nodes), barycentric
 interpolation, the Lanczos spectral norm of (42) (dense SVD), the reverse-mode Jacobian
-rows of (37) (forward mode) and their pull-back (plain autodiff), and the Jacobi SVD of
-(47) (LAPACK). The controller's equations themselves: ``test_iddottc.py``."""
+rows of (37) (forward mode) and their pull-back (plain autodiff), the Jacobi SVD of
+(47) (LAPACK), and the passes over agents in chunks (the map over all agents at once).
+The controller's equations themselves: ``test_iddottc.py``."""
 
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ from iddc import Graph
 from iddc._local import (
     JacobianBlocks,
     block_to_dense,
+    chunked_map,
     gather_neighbours,
     jacobian_blocks,
     state_blocks,
@@ -234,3 +236,22 @@ def test_jacobi_svd_matches_lapack(n, m):
     np.testing.assert_allclose(np.asarray(b)[keep], expected[keep], rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(np.asarray(b)[1], expected[1], atol=1e-3)
     assert bool(ill[0]) and np.isinf(cond[0]) and (m == 1 or bool(ill[1]))
+
+
+@pytest.mark.parametrize("n_agents,chunk", [(13, 5), (12, 5), (12, 4), (7, 7), (1, 3)])
+def test_chunked_map_is_the_map_over_all_agents_with_or_without_overlap(n_agents, chunk):
+    """Per-agent work in chunks equals it on all agents at once, bitwise: where the
+    chunk does not divide N (13 in chunks of 5: starts 0, 5, 8) the last chunk
+    overlaps the one before it instead of padding every leaf with copies."""
+    rng = np.random.default_rng(0)
+    w = jnp.asarray(rng.normal(size=(n_agents, 3, 4)), jnp.float32)
+    x = jnp.asarray(rng.normal(size=(n_agents, 4)), jnp.float32)
+
+    def fn(w, x):
+        h = jnp.tanh(jnp.einsum("aij,aj->ai", w, x))
+        return {"h": h, "s": h.sum(1) * x[:, 0]}
+
+    whole = jax.jit(fn)(w, x)
+    parts = jax.jit(lambda w, x: chunked_map(fn, n_agents, chunk, w, x))(w, x)
+    for key in ("h", "s"):
+        np.testing.assert_array_equal(np.asarray(parts[key]), np.asarray(whole[key]), key)
