@@ -315,8 +315,7 @@ def chunked_map(fn: Callable[..., object], n_agents: int, chunk: int, *args: obj
 
     starts = np.minimum(np.arange(n_chunks) * chunk, n_agents - chunk).astype(np.int32)
 
-    def take(i: jax.Array) -> object:
-        start = jnp.asarray(starts)[i]
+    def take(start: jax.Array) -> object:
         return jax.tree_util.tree_map(
             lambda a: jax.lax.dynamic_slice_in_dim(a, start, chunk, axis=0), args
         )  # fmt: skip
@@ -330,7 +329,7 @@ def chunked_map(fn: Callable[..., object], n_agents: int, chunk: int, *args: obj
         start = jnp.asarray(starts)[i]
         return jax.tree_util.tree_map(
             lambda o, r: jax.lax.dynamic_update_slice_in_dim(o, r, start, axis=0),
-            acc, fn(*take(i)),
+            acc, fn(*take(start)),
         )  # fmt: skip
 
     return jax.lax.fori_loop(0, n_chunks, body, init)

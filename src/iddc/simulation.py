@@ -56,6 +56,12 @@ def _controller_step(
     return u, state, controller.diagnostics(state)
 
 
+def _packed_step(controller: Controller, state: Any, obs: Observation, trips: Any) -> Any:
+    """:func:`_controller_step` as a packed program takes it: ``((U, diagnostics), state)``."""
+    u, new, diag = _controller_step(controller, state, obs, trips)
+    return (u, diag), new
+
+
 class Stepper:
     """:func:`_controller_step` for a loop that calls it once per sample, on a packed
     state: the step-by-step loop of :func:`simulate` and :class:`iddc.Loop` use it.
@@ -78,23 +84,17 @@ class Stepper:
 
     def start(self, state: Any, obs: Observation) -> Any:
         """The initial ``state``, widened and packed for this controller's program."""
-        from .control._packed import Layout, packer, program
+        from .control._packed import ControllerPrograms
 
         self.program = None
         wide = _rollout.widened(self.controller, state, obs)
         if wide is None:
             return state
-        dyn, static = eqx.partition(self.controller, eqx.is_array)
-        p_layout, layout = Layout.of(dyn), Layout.of(wide)
-
-        def fn(d: Any, s: Any, o: Observation, trips: Any) -> Any:
-            u, new, diag = _controller_step(eqx.combine(d, static), s, o, trips)
-            return (u, diag), new
-
+        programs = ControllerPrograms(self.controller, wide)
         key = ("iddc.Stepper", _rollout.signature((self.controller, wide, obs)))
-        self.program = program(key, fn, p_layout, layout)
-        self.params = packer(p_layout)(dyn)
-        return packer(layout)(wide)
+        self.program = programs.program(_packed_step, key=key)
+        self.params = programs.params
+        return programs.pack(wide)
 
     def __call__(self, state: Any, obs: Observation, trips: Any) -> tuple[Any, Any, Any]:
         """``(U, new state, diagnostics)``; U and the diagnostics as NumPy arrays."""

@@ -28,11 +28,12 @@ from dataclasses import dataclass
 from math import prod
 from typing import Any
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["PACK_LIMIT", "Layout", "PackedProgram", "packer", "program"]
+__all__ = ["PACK_LIMIT", "ControllerPrograms", "Layout", "PackedProgram", "packer", "program"]
 
 #: Leaves of at most this many elements are packed; packing copies them into the
 #: output buffer once per call (at N = 1,000 IDDOTTC's state leaves are at most
@@ -65,12 +66,12 @@ class Layout:
         or anything :func:`jnp.asarray` takes): strongly typed leaves of at most
         ``limit`` elements are packed."""
         leaves, treedef = jax.tree_util.tree_flatten(tree)
+        kinds = tuple(map(_kind, leaves))
         groups: dict[np.dtype, int] = {}
         sizes: list[int] = []
         slots: list[Slot] = []
         loose = 0
-        for kind in map(_kind, leaves):
-            shape, dtype, weak = kind
+        for shape, dtype, weak in kinds:
             if weak or prod(shape) > limit or not isinstance(dtype, np.dtype):
                 slots.append((-1, loose, shape))
                 loose += 1
@@ -80,12 +81,11 @@ class Layout:
                 sizes.append(0)
             slots.append((g, sizes[g], shape))
             sizes[g] += prod(shape)
-        kinds = tuple(map(_kind, leaves))
         return cls(treedef, tuple(slots), tuple(groups), tuple(sizes), loose, kinds)
 
-    def check(self, tree: Any, what: str = "tree") -> None:
-        """Raise ``ValueError`` naming the first leaf whose structure, shape, dtype or
-        weak type is not the layout's."""
+    def check(self, tree: Any, what: str = "tree") -> list[Any]:
+        """``tree``'s leaves; ``ValueError`` naming the first leaf whose structure, shape,
+        dtype or weak type is not the layout's."""
         leaves, treedef = jax.tree_util.tree_flatten(tree)
         if treedef != self.treedef:
             raise ValueError(f"the {what}'s structure {treedef} is not the layout's {self.treedef}")
@@ -95,14 +95,14 @@ class Layout:
                     f"the {what}'s leaf {i} is (shape, dtype, weak type) {kind}, the "
                     f"layout's {want}: its dtypes must not change from call to call"
                 )
+        return leaves
 
     def pack(self, tree: Any) -> tuple[tuple[jax.Array, ...], tuple[Any, ...]]:
         """``(buffers, loose)``: one flat buffer per dtype and the unpacked leaves.
 
         Traceable (inside a program the concatenation is one copy); outside one it
-        runs operation by operation, so loops compile it (:class:`PackedStep`)."""
-        self.check(tree)
-        leaves = jax.tree_util.tree_leaves(tree)
+        runs operation by operation, so loops compile it (:func:`packer`)."""
+        leaves = self.check(tree)
         parts: list[list[jax.Array]] = [[] for _ in self.dtypes]
         loose = []
         for (g, _, _), leaf in zip(self.slots, leaves, strict=True):
@@ -242,3 +242,28 @@ def packer(layout: Layout) -> Callable[[Any], Any]:
             _PACKERS.clear()
         _PACKERS[layout] = jax.jit(layout.pack)
     return _PACKERS[layout]
+
+
+class ControllerPrograms:
+    """Packed programs of ``fn(controller, state, *args)`` on one controller: its
+    array leaves split off and packed once (:attr:`params`), the state's layout taken
+    from ``state``, and :attr:`pack` to pack such a state."""
+
+    def __init__(self, controller: Any, state: Any) -> None:
+        dyn, self._static = eqx.partition(controller, eqx.is_array)
+        self.params_layout, self.layout = Layout.of(dyn), Layout.of(state)
+        self.params = packer(self.params_layout)(dyn)
+        self.pack = packer(self.layout)
+
+    def program(self, fn: Callable[..., Any], *, key: Any = None,
+                advances: bool = True) -> PackedProgram:  # fmt: skip
+        """``fn`` as a :class:`PackedProgram` (called ``prog(self.params, packed, *args)``);
+        with ``key``, kept per key and layouts (:func:`program`)."""
+        static = self._static
+
+        def on_params(d: Any, s: Any, *args: Any) -> Any:
+            return fn(eqx.combine(d, static), s, *args)
+
+        if key is None:
+            return PackedProgram(on_params, self.params_layout, self.layout, advances=advances)
+        return program(key, on_params, self.params_layout, self.layout, advances=advances)

@@ -177,22 +177,16 @@ class PackedAgent:
     :meth:`unpack`, for the hand-over and the checkpoint."""
 
     def __init__(self, ctrl: Any, state: Any) -> None:
-        from ..control._packed import Layout, PackedProgram, packer
+        from ..control._packed import ControllerPrograms
 
-        dyn, static = eqx.partition(ctrl, eqx.is_array)
-        p_layout, self.layout = Layout.of(dyn), Layout.of(state)
-
-        def step(d: Any, s: Any, o: Observation, own: Any, heard: Any) -> Any:
-            u, new, diag = agent_step(eqx.combine(d, static), s, o, own, heard)
+        def step(c: Any, s: Any, o: Observation, own: Any, heard: Any) -> Any:
+            u, new, diag = agent_step(c, s, o, own, heard)
             return (u, diag), new
 
-        def predict(d: Any, s: Any, y: Any) -> Any:
-            return own_prediction(eqx.combine(d, static), s, y)
-
-        self._step = PackedProgram(step, p_layout, self.layout)
-        self._predict = PackedProgram(predict, p_layout, self.layout, advances=False)
-        self._params = packer(p_layout)(dyn)
-        self.pack = packer(self.layout)
+        programs = ControllerPrograms(ctrl, state)
+        self._step = programs.program(step)
+        self._predict = programs.program(own_prediction, advances=False)
+        self._params, self.pack, self.layout = programs.params, programs.pack, programs.layout
 
     def unpack(self, packed: Any) -> Any:
         return self.layout.unpack_host(packed)
